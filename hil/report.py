@@ -1,0 +1,72 @@
+"""Printing Table II and writing a run's time series and plots."""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from controller.cases import CASES
+from hil.metrics import PAPER_TABLE_II, Metrics
+
+
+def table_ii(rows: dict[int, Metrics]) -> str:
+    head = (f"{'case':<34} {'overshoot [m]':>20} {'steady-state [m]':>20} {'sway p-p [deg]':>20}"
+            f" {'chatter TV [A/s]':>16} {'settle [s]':>10}")
+    lines = [head, f"{'':<34} {'sim':>9} {'paper':>10} {'sim':>9} {'paper':>10} {'sim':>9} {'paper':>10}", "-" * len(head)]
+    for case, m in rows.items():
+        po, ps, pp = PAPER_TABLE_II[case]
+        settle = "never" if math.isnan(m.sway_settling_time) else f"{m.sway_settling_time:.2f}"
+        lines.append(f"{case} {CASES[case]:<32} {m.max_overshoot:>9.4f} {po:>10.3f} {m.steady_state_error:>9.5f}"
+                     f" {ps:>10.3f} {m.sway_peak_to_peak:>9.4f} {pp:>10.3f} {m.current_total_variation:>16.1f}"
+                     f" {settle:>10}")
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, data: dict[str, np.ndarray]) -> None:
+    cols = list(data)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        w.writerows(zip(*(np.asarray(data[c]).tolist() for c in cols)))
+
+
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    with open(path, newline="") as f:
+        r = csv.reader(f)
+        cols = next(r)
+        rows = [[float(v) for v in row] for row in r]
+    arr = np.array(rows) if rows else np.empty((0, len(cols)))
+    return {c: arr[:, j] for j, c in enumerate(cols)}
+
+
+def write_plots(path: Path, runs: dict[int, dict[str, np.ndarray]]) -> Path | None:
+    """The paper's Figs. 4-16 in one PNG (position, error, sway, current, sliding function), or None without matplotlib."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, axes = plt.subplots(5, 1, figsize=(9, 13), sharex=True)
+    panels = [("trolley_position", "position [m]"), ("position_error", "position error [m]"),
+              ("sway_angle", "sway angle [deg]"), ("current_cmd", "current command [A]"),
+              ("sliding", "sliding function s_x")]
+    for case, d in runs.items():
+        t = d["time"]
+        for ax, (col, label) in zip(axes, panels):
+            y = np.degrees(d[col]) if col == "sway_angle" else d[col]
+            ax.plot(t, y, lw=0.8, label=f"case {case}")
+            ax.set_ylabel(label)
+    first = next(iter(runs.values()))
+    axes[0].plot(first["time"], first["trolley_position_cmd"], "k--", lw=0.8, label="command")
+    axes[2].plot(first["time"], np.degrees(first["sway_angle_cmd"]), "k--", lw=0.8, label="reference")
+    for ax in axes:
+        ax.grid(True, lw=0.3)
+    axes[0].legend(loc="lower right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

@@ -1,0 +1,53 @@
+import pytest
+
+from controller.errors import ConfigError
+from hil.config import ExperimentConfig, load_config, to_toml
+
+
+def write(tmp_path, text):
+    p = tmp_path / "cfg.toml"
+    p.write_text(text)
+    return p
+
+
+def test_defaults_are_table_i_and_the_paper_scenario():
+    cfg = load_config()
+    assert cfg.scenario == "paper"
+    n, g = cfg.controller.nominal, cfg.controller.smc
+    assert (n.trolley_mass, n.load_mass, n.rope_length, n.inertia, n.torque_constant) == (3.0, 1.0, 0.64, 0.5, 10.3)
+    assert (g.c_x, g.c_theta, g.k_i, g.k_x, g.eta_x, g.delta, g.g_m, g.k_f) == (3.0, 3.54, 0.05, 5.45, 5.45, 0.0004, 5.0, 1500.0)
+    assert cfg.rig.trolley_mass == 3.5 and cfg.disturbances.actuator_torque == 0.85
+
+
+def test_toml_round_trip(tmp_path):
+    cfg = load_config(write(tmp_path, "[controller.smc]\neta_x = 7.0\n[rig]\nload_mass = 1.2\n"))
+    assert cfg.controller.smc.eta_x == 7.0 and cfg.rig.load_mass == 1.2
+    again = load_config(write(tmp_path, to_toml(cfg)))
+    assert again == cfg
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("[rig]\nload_mass = -1.0\n", "rig: load_mass = -1.0"),
+    ("[rig]\nl1 = 0.9\n", "l2"),
+    ("[controller.smc]\nbogus = 1\n", "controller.smc.bogus: unknown setting"),
+    ("[trajectory]\nv_max = 'fast'\n", "trajectory.v_max = 'fast': expected float"),
+    ("scenario = 'moon'\n", "scenario = 'moon'"),
+    ("[trajectory]\nv_max = 0.8\n", "end position"),       # 2.46 m: beyond the linkage
+    ("[trajectory]\nstart_position = 0.05\n", "initial_position = 0.05"),
+    ("control_rate_hz = 5\n", "control_rate_hz"),
+    ("[rig\n", "not valid TOML"),
+])
+def test_bad_config_values_name_the_field(tmp_path, text, needle):
+    with pytest.raises(ConfigError, match=None) as err:
+        load_config(write(tmp_path, text))
+    assert needle in str(err.value)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_config_error_is_a_value_error():
+    with pytest.raises(ValueError):
+        ExperimentConfig(control_rate_hz=-1)

@@ -1,0 +1,233 @@
+"""The overhead-crane rig as a plant: motor, gear, crank-slider linkage, trolley and pendulum.
+
+One Lagrangian in the generalised coordinates (q, theta) gives the whole model,
+so with damping and friction at zero and no current the mechanical energy is
+conserved (tests/virtual_rig/test_plant.py checks it).
+
+| state    | meaning                           | unit  | range                          |
+|----------|-----------------------------------|-------|--------------------------------|
+| q        | crank angle (motor angle / N)     | rad   | end stops at travel_min/max    |
+| q_dot    | crank angular velocity            | rad/s |                                |
+| theta    | sway angle of the load            | rad   | (-pi/2, pi/2) in practice      |
+| theta_dot| sway angular velocity             | rad/s |                                |
+
+| input    | meaning                           | unit  |
+|----------|-----------------------------------|-------|
+| current  | motor current (after the drive)   | A     |
+
+Kinematics: x = fw(q) (eq. 12), x_dot = J(q) q_dot (eq. 15); the load is at
+(x + l sin theta, -l cos theta).
+
+    T = 1/2 (J_m N^2 + (m_x + m) J^2) q_dot^2 + m l cos(theta) J q_dot theta_dot + 1/2 m l^2 theta_dot^2
+    V = m g l (1 - cos theta)
+
+Euler-Lagrange with the generalised forces
+    Q_q     = N (K_t I - T_dis) - N^2 D q_dot + J (F_trolley + F_wind)   (eqs. 6-11 at the crank)
+    Q_theta = l cos(theta) F_wind - c_sway theta_dot
+gives, in x-terms, exactly the paper's eqs. (1)-(2) plus the actuator
+dynamics (6)-(11). F_trolley = -d_vx x_dot - F_c tanh(x_dot / v_eps) is viscous
+plus (smoothed) Coulomb friction. Integrator: classical RK4 with a fixed
+sub-step `physics_dt`; disturbances are held constant over one sub-step.
+"""
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+
+from controller.errors import require
+from controller.linkage import Linkage
+
+
+@dataclass(frozen=True)
+class RigParams:
+    """True physical parameters of the rig (what the controller's nominal model only approximates)."""
+
+    l1: float = 0.77                 # crank length [m]
+    l2: float = 0.8                  # connecting-rod length [m]
+    trolley_mass: float = 3.0        # m_x [kg]
+    load_mass: float = 1.0           # m [kg]
+    rope_length: float = 0.64        # l [m]
+    gravity: float = 9.807           # g [m/s^2]
+    trolley_damping: float = 2.5     # d_vx [N s/m]
+    coulomb_friction: float = 0.0    # F_c [N] on the trolley
+    friction_velocity: float = 0.01  # v_eps [m/s] of the tanh-smoothed Coulomb friction
+    sway_damping: float = 0.0        # c_sway [N m s/rad] on the rope joint
+    motor_inertia: float = 1.0e-4    # J_m [kg m^2] at the motor shaft
+    motor_damping: float = 1.0e-4    # D [N m s/rad] at the motor shaft
+    torque_constant: float = 0.0412  # K_t [N m/A] at the motor shaft
+    gear_ratio: float = 50.0         # N: motor turns per crank turn
+    travel_min: float = 0.1          # end stop [m]
+    travel_max: float = 1.5          # end stop [m]
+    initial_position: float = 0.3    # trolley position at reset [m]
+    initial_sway: float = 0.0        # sway angle at reset [rad]
+    physics_dt: float = 0.001        # integrator sub-step [s]
+
+    def __post_init__(self) -> None:
+        Linkage(self.l1, self.l2)  # validates l1, l2
+        for name in ("trolley_mass", "load_mass", "rope_length", "gravity", "motor_inertia",
+                     "torque_constant", "gear_ratio", "physics_dt", "friction_velocity"):
+            v = getattr(self, name)
+            require(math.isfinite(v) and v > 0, name, v, "must be a finite number > 0")
+        for name in ("trolley_damping", "coulomb_friction", "sway_damping", "motor_damping"):
+            v = getattr(self, name)
+            require(math.isfinite(v) and v >= 0, name, v, "must be a finite number >= 0")
+        lo, hi = self.l2 - self.l1, self.l2 + self.l1
+        require(lo < self.travel_min < self.travel_max < hi, "travel_min/travel_max",
+                (self.travel_min, self.travel_max), f"need {lo:.3f} < travel_min < travel_max < {hi:.3f} m")
+        require(self.travel_min <= self.initial_position <= self.travel_max, "initial_position",
+                self.initial_position, "must lie between travel_min and travel_max")
+        require(abs(self.initial_sway) < math.pi / 2, "initial_sway", self.initial_sway, "must be within +-pi/2 rad")
+        require(self.physics_dt <= 0.002, "physics_dt", self.physics_dt, "must be <= 2 ms for RK4 accuracy")
+
+    @property
+    def linkage(self) -> Linkage:
+        return Linkage(self.l1, self.l2)
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Disturbances the rig applies on top of its true dynamics."""
+
+    actuator_torque: float = 0.0        # T_dis [N m] at the motor shaft, eq. (6)
+    actuator_torque_start: float = 0.0  # time it appears [s]
+    wind: str = "none"                  # none | step | gust | noise : horizontal force on the load
+    wind_force: float = 0.0             # step/gust amplitude, or noise standard deviation [N]
+    wind_start: float = 0.0             # [s]
+    wind_duration: float = 1.0          # gust length [s]
+    wind_bandwidth: float = 2.0         # noise: first-order bandwidth [rad/s]
+    seed: int = 1
+
+    def __post_init__(self) -> None:
+        require(self.wind in ("none", "step", "gust", "noise"), "wind", self.wind,
+                "must be one of none, step, gust, noise")
+        require(self.wind_duration > 0, "wind_duration", self.wind_duration, "must be > 0 s")
+        require(self.wind_bandwidth > 0, "wind_bandwidth", self.wind_bandwidth, "must be > 0 rad/s")
+        require(self.wind_force >= 0 or self.wind != "noise", "wind_force", self.wind_force,
+                "a noise standard deviation must be >= 0 N")
+
+
+@dataclass
+class PlantState:
+    t: float = 0.0          # simulation time [s]
+    q: float = 0.0          # crank angle [rad]
+    q_dot: float = 0.0      # [rad/s]
+    theta: float = 0.0      # sway angle [rad]
+    theta_dot: float = 0.0  # [rad/s]
+    wind: float = 0.0       # current wind force on the load [N]
+    at_stop: bool = False   # the trolley is against an end stop
+
+
+class CranePlant:
+    """Pure plant: `reset()`, then `step(current, dt)`; no clocks, no I/O."""
+
+    def __init__(self, params: RigParams, disturbances: DisturbanceConfig | None = None):
+        self.p = params
+        self.d = disturbances or DisturbanceConfig()
+        self.linkage = params.linkage
+        self.q_min = self.linkage.crank_angle(params.travel_min)
+        self.q_max = self.linkage.crank_angle(params.travel_max)
+        p = params
+        N = p.gear_ratio
+        # Constants of _accel, bound once (the integrator calls it 4x per sub-step).
+        self._k = (p.l1, p.l1 ** 2, p.l2 ** 2, p.load_mass, p.rope_length, N, p.trolley_mass + p.load_mass,
+                   p.motor_inertia * N * N, p.torque_constant, N * N * p.motor_damping, p.trolley_damping,
+                   p.coulomb_friction, p.friction_velocity, p.sway_damping, p.load_mass * p.gravity)
+        self.state = PlantState()
+        self.reset()
+
+    def reset(self) -> PlantState:
+        self._rng = random.Random(self.d.seed)
+        self._noise = 0.0
+        self.state = PlantState(q=self.linkage.crank_angle(self.p.initial_position), theta=self.p.initial_sway)
+        return self.state
+
+    # --- derived quantities -------------------------------------------------
+    @property
+    def trolley_position(self) -> float:
+        return self.linkage.position(self.state.q)
+
+    @property
+    def trolley_velocity(self) -> float:
+        return self.linkage.jacobian(self.state.q) * self.state.q_dot
+
+    def energy(self) -> float:
+        """Total mechanical energy T + V [J]."""
+        p, s = self.p, self.state
+        J = self.linkage.jacobian(s.q)
+        m11 = p.motor_inertia * p.gear_ratio ** 2 + (p.trolley_mass + p.load_mass) * J * J
+        m12 = p.load_mass * p.rope_length * math.cos(s.theta) * J
+        m22 = p.load_mass * p.rope_length ** 2
+        kin = 0.5 * m11 * s.q_dot ** 2 + m12 * s.q_dot * s.theta_dot + 0.5 * m22 * s.theta_dot ** 2
+        return kin + p.load_mass * p.gravity * p.rope_length * (1.0 - math.cos(s.theta))
+
+    # --- disturbances -------------------------------------------------------
+    def _wind_at(self, t: float, h: float) -> float:
+        d = self.d
+        if d.wind == "none" or t < d.wind_start:
+            return 0.0
+        if d.wind == "step":
+            return d.wind_force
+        if d.wind == "gust":
+            u = (t - d.wind_start) / d.wind_duration
+            return 0.5 * d.wind_force * (1.0 - math.cos(2.0 * math.pi * u)) if u < 1.0 else 0.0
+        # Ornstein-Uhlenbeck noise with stationary standard deviation wind_force.
+        a = math.exp(-d.wind_bandwidth * h)
+        self._noise = a * self._noise + d.wind_force * math.sqrt(1.0 - a * a) * self._rng.gauss(0.0, 1.0)
+        return self._noise
+
+    def _torque_dis_at(self, t: float) -> float:
+        return self.d.actuator_torque if t >= self.d.actuator_torque_start else 0.0
+
+    # --- dynamics -----------------------------------------------------------
+    def _accel(self, q, qd, th, thd, current, t_dis, f_wind):
+        """(q_ddot, theta_ddot) from the Euler-Lagrange equations (module docstring)."""
+        l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self._k
+        c, s = math.cos(q), math.sin(q)
+        r2 = l2sq - l1sq * c * c
+        r = math.sqrt(r2)
+        J = l1 * c + l1sq * s * c / r                                      # eq. 13 (corrected)
+        Jq = -l1 * s + l1sq * ((c * c - s * s) / r - l1sq * s * s * c * c / (r2 * r))
+        cth, sth = math.cos(th), math.sin(th)
+        xd = J * qd
+        f_trolley = -dvx * xd - fc * math.tanh(xd / veps)
+        q_force = N * (kt * current - t_dis) - nnd * qd + J * (f_trolley + f_wind)
+        m11 = jeq + mt * J * J
+        m12 = m * l * cth * J
+        m22 = m * l * l
+        rhs1 = q_force - mt * J * Jq * qd * qd + m * l * sth * J * thd * thd
+        rhs2 = l * cth * f_wind - csw * thd - m * l * cth * Jq * qd * qd - mg * l * sth
+        det = m11 * m22 - m12 * m12
+        return (rhs1 * m22 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det
+
+    def step(self, current: float, dt: float) -> PlantState:
+        """Advance by dt [s] with the motor current held at `current` [A] (zero-order hold)."""
+        s = self.state
+        n = max(1, int(math.ceil(dt / self.p.physics_dt - 1e-9)))
+        h = dt / n
+        acc = self._accel
+        q, qd, th, thd, t = s.q, s.q_dot, s.theta, s.theta_dot, s.t
+        for _ in range(n):
+            td = self._torque_dis_at(t)
+            fw = self._wind_at(t, h)
+            a1, b1 = acc(q, qd, th, thd, current, td, fw)
+            h2 = 0.5 * h
+            a2, b2 = acc(q + h2 * qd, qd + h2 * a1, th + h2 * thd, thd + h2 * b1, current, td, fw)
+            a3, b3 = acc(q + h2 * (qd + h2 * a1), qd + h2 * a2, th + h2 * (thd + h2 * b1), thd + h2 * b2,
+                         current, td, fw)
+            a4, b4 = acc(q + h * (qd + h2 * a2), qd + h * a3, th + h * (thd + h2 * b2), thd + h * b3,
+                         current, td, fw)
+            q += h * (qd + h * (a1 + a2 + a3) / 6.0)
+            qd += h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
+            th += h * (thd + h * (b1 + b2 + b3) / 6.0)
+            thd += h * (b1 + 2.0 * b2 + 2.0 * b3 + b4) / 6.0
+            t += h
+            s.at_stop = False
+            if q < self.q_min or q > self.q_max:   # inelastic end stop
+                q = min(max(q, self.q_min), self.q_max)
+                if (q == self.q_min and qd < 0) or (q == self.q_max and qd > 0):
+                    qd = 0.0
+                s.at_stop = True
+            s.wind = fw
+        s.q, s.q_dot, s.theta, s.theta_dot, s.t = q, qd, th, thd, t
+        return s

@@ -1,0 +1,40 @@
+"""Named scenarios: the rig's true parameters and disturbances, as overrides of the defaults.
+
+`paper` is chosen so the five cases reproduce Section IV's qualitative findings
+(docs/scenarios.md gives the reasoning and the figures):
+  * the rig is heavier and more damped than the nominal model (m_x 3.5 vs 3.0 kg,
+    d_vx 3.0 vs 2.5 kg/s), and its crank-axis inertia J_m N^2 + (m_x+m) J(q)^2
+    varies with q while the nominal M~ is a constant;
+  * Coulomb friction of 6 N on the rail, nearly sticking (v_eps = 2 mm/s);
+  * a drag torque of 0.85 N m on the motor shaft from t = 1 s (e.g. a dragging
+    brake or cable carrier): about 21 A at the crank. That is more than case 1's
+    switching term eta_x can supply (~16 A at the end of travel) and less than
+    case 2's 2 eta_x: the paper's "switching gain not high enough to compensate
+    the external disturbance".
+"""
+from __future__ import annotations
+
+from controller.errors import ConfigError
+
+SCENARIOS: dict[str, dict[str, dict]] = {
+    "nominal": {},
+    "paper": {
+        "rig": {
+            "trolley_mass": 3.5,
+            "trolley_damping": 3.0,
+            "coulomb_friction": 6.0,
+            "friction_velocity": 0.002,
+        },
+        "disturbances": {
+            "actuator_torque": 0.85,
+            "actuator_torque_start": 1.0,
+        },
+    },
+}
+
+
+def scenario_overrides(name: str) -> dict[str, dict]:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ConfigError(f"scenario = {name!r}: unknown scenario, choose one of {sorted(SCENARIOS)}") from None
