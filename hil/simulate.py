@@ -13,6 +13,7 @@ import numpy as np
 from controller.base import Measurement
 from controller.cases import make_controller
 from controller.trajectory import Trajectory
+from drivers.protocol import quantise_current
 from hil.config import ExperimentConfig
 from hil.metrics import Metrics, compute_metrics
 from virtual_rig.plant import CranePlant
@@ -28,11 +29,6 @@ class RunResult:
     case: int
     data: dict[str, np.ndarray]
     metrics: Metrics
-
-
-def quantise_current(current: float) -> float:
-    """The drive receives the current in whole mA (DRIVE_CMD bytes 0-1)."""
-    return round(current * 1000.0) / 1000.0
 
 
 def run_offline(cfg: ExperimentConfig, case: int) -> RunResult:

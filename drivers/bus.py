@@ -1,0 +1,90 @@
+"""Opening a CAN bus the way python-can's own tools do: -i/-c/-b, python-can's config file and
+CAN_* environment variables. With nothing configured: SocketCAN vcan0 if it exists, else the
+host-local udp_multicast bus with hop limit 0 (frames never leave this host).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass, field
+
+import can
+
+from controller.errors import ConfigError, HilError
+
+DEFAULT_GROUP = "239.74.163.2"
+DEFAULT_PORT = 43113
+
+
+class BusError(HilError, OSError):
+    """The bus could not be opened or used."""
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    options: dict = field(default_factory=dict)   # further python-can Bus keyword arguments
+
+
+def add_bus_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("bus (as python-can's tools; also CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE and ~/.canrc)")
+    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, kvaser, udp_multicast")
+    g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0, PCAN_USBBUS1, or a multicast group")
+    g.add_argument("-b", "--bitrate", type=int, help="bitrate [bit/s] (protocol v1: 1000000)")
+    g.add_argument("--bus-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra python-can Bus argument, e.g. port=43200 or hop_limit=0 (repeatable)")
+
+
+def bus_config_from_args(args) -> BusConfig:
+    opts = {}
+    for item in getattr(args, "bus_opt", []) or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--bus-opt {item!r}: expected KEY=VALUE")
+        opts[key] = can.util.cast_from_string(value)
+    return BusConfig(args.interface, args.channel, args.bitrate, opts)
+
+
+def vcan0_present() -> bool:
+    return os.path.exists("/sys/class/net/vcan0")
+
+
+def resolve(cfg: BusConfig) -> dict:
+    """The python-can Bus keyword arguments this configuration means."""
+    given = {k: v for k, v in (("interface", cfg.interface), ("channel", cfg.channel), ("bitrate", cfg.bitrate))
+             if v is not None}
+    given.update(cfg.options)
+    try:
+        kw = dict(can.util.load_config(config=dict(given)))
+    except can.CanInterfaceNotImplementedError as exc:
+        if "interface" in given:
+            raise ConfigError(f"interface = {given['interface']!r}: {exc}") from None
+        kw = {}   # nothing configured anywhere: our default
+    if not kw.get("interface"):
+        if vcan0_present():
+            kw = {"interface": "socketcan", "channel": "vcan0", **given}
+        else:
+            kw = {"interface": "udp_multicast", "channel": DEFAULT_GROUP, "port": DEFAULT_PORT, **given}
+    if kw["interface"] == "udp_multicast":
+        kw.setdefault("hop_limit", 0)        # never send off the host by default
+        kw.setdefault("port", DEFAULT_PORT)
+        kw["channel"] = kw.get("channel") or DEFAULT_GROUP
+        kw.pop("bitrate", None)
+    kw = {k: v for k, v in kw.items() if v is not None}
+    kw.pop("timing", None) if kw.get("interface") in ("udp_multicast", "virtual") else None
+    return kw
+
+
+def describe(kw: dict) -> str:
+    extra = ", ".join(f"{k}={v}" for k, v in kw.items() if k not in ("interface", "channel"))
+    return f"{kw.get('interface')}:{kw.get('channel')}" + (f" ({extra})" if extra else "")
+
+
+def open_bus(cfg: BusConfig = BusConfig()) -> can.BusABC:
+    kw = resolve(cfg)
+    try:
+        return can.Bus(**kw)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise BusError(f"cannot open CAN bus {describe(kw)}: {exc}") from exc

@@ -1,0 +1,140 @@
+"""Controller-side device drivers for protocol v1: the motor drive, the encoder and the PSD camera.
+
+`RigLink` owns the bus and the codec and routes each received frame to its
+driver; the drivers keep the latest valid value and its age, so the loop can
+detect a silent sensor. Nothing here raises on a bad frame: the codec counts it.
+Another device map (a user's DBC, a CiA 402 drive) replaces this module, not the controller.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import can
+
+from controller.linkage import Linkage
+from drivers.protocol import (Codec, EncoderFrame, EncoderStatus, ProtocolConfig, PsdFrame, PsdStatus,
+                              Rejection, RigStatusFrame)
+
+
+class _Sampled:
+    def __init__(self) -> None:
+        self.t_last: float | None = None   # monotonic time of the last valid frame [s]
+        self.frames = 0
+
+    def age(self, now: float) -> float:
+        """Seconds since the last valid frame (inf before the first)."""
+        return math.inf if self.t_last is None else now - self.t_last
+
+
+class Encoder(_Sampled):
+    def __init__(self, counts_per_rev: int = 16384, gear_ratio: float = 50.0, linkage: Linkage = Linkage()):
+        super().__init__()
+        self.rad_per_count = 2 * math.pi / (counts_per_rev * gear_ratio)
+        self.linkage = linkage
+        self.last: EncoderFrame | None = None
+
+    def on_frame(self, f: EncoderFrame, now: float) -> None:
+        self.last, self.t_last = f, now
+        self.frames += 1
+
+    @property
+    def counts(self) -> int:
+        return self.last.position_counts
+
+    @property
+    def crank_angle(self) -> float:
+        return self.last.position_counts * self.rad_per_count
+
+    @property
+    def trolley_position(self) -> float:
+        return self.linkage.position(self.crank_angle)
+
+
+class PsdCamera(_Sampled):
+    def __init__(self) -> None:
+        super().__init__()
+        self.last: PsdFrame | None = None
+
+    def on_frame(self, f: PsdFrame, now: float) -> None:
+        self.last, self.t_last = f, now
+        self.frames += 1
+
+    @property
+    def sway_angle(self) -> float:
+        return self.last.sway_angle
+
+    @property
+    def valid(self) -> bool:
+        return self.last is not None and bool(self.last.status & PsdStatus.VALID)
+
+
+class MotorDrive(_Sampled):
+    """Sends DRIVE_CMD; its state comes back in ENCODER status bits and RIG_STATUS."""
+
+    def __init__(self, link: "RigLink"):
+        super().__init__()
+        self.link = link
+        self.status: RigStatusFrame | None = None
+        self.encoder_status = 0
+
+    def command(self, current: float, flags: int, cycle: int) -> int:
+        """Send one DRIVE_CMD; returns its rolling counter (echoed back in ENCODER byte 5)."""
+        can_id, data = self.link.codec.encode_drive_cmd(current, flags, cycle)
+        self.link.send(can_id, data)
+        return data[6]
+
+    def on_status(self, f: RigStatusFrame, now: float) -> None:
+        self.status, self.t_last = f, now
+        self.frames += 1
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.encoder_status & EncoderStatus.DRIVE_ENABLED)
+
+    @property
+    def fault(self) -> bool:
+        return bool(self.encoder_status & EncoderStatus.FAULT)
+
+
+class RigLink:
+    def __init__(self, bus: can.BusABC, protocol: ProtocolConfig = ProtocolConfig(), encoder: Encoder | None = None):
+        self.bus = bus
+        self.codec = Codec(protocol)
+        self.encoder = encoder or Encoder()
+        self.psd = PsdCamera()
+        self.drive = MotorDrive(self)
+        self.send_errors = 0
+        self.rejections: list[Rejection] = []   # the most recent few, for messages
+
+    def send(self, can_id: int, data: bytes) -> bool:
+        try:
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            return True
+        except can.CanError:
+            self.send_errors += 1
+            return False
+
+    def handle(self, msg: can.Message, now: float):
+        f = self.codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame)
+        if isinstance(f, EncoderFrame):
+            self.encoder.on_frame(f, now)
+            self.drive.encoder_status = f.status
+        elif isinstance(f, PsdFrame):
+            self.psd.on_frame(f, now)
+        elif isinstance(f, RigStatusFrame):
+            self.drive.on_status(f, now)
+        elif isinstance(f, Rejection):
+            self.rejections = (self.rejections + [f])[-8:]
+        return f
+
+    def poll(self, now: float, timeout: float = 0.0, max_frames: int = 1000) -> int:
+        """Drain what has arrived (waiting up to `timeout` for the first frame); returns frames handled."""
+        n = 0
+        while n < max_frames:
+            msg = self.bus.recv(timeout if n == 0 else 0.0)
+            if msg is None:
+                break
+            self.handle(msg, now)
+            n += 1
+        return n

@@ -1,0 +1,104 @@
+"""Fixtures that start real processes on real buses, and always clean them up.
+
+Buses: `udp_multicast` (hop limit 0, a port of its own per test) everywhere; SocketCAN `vcan0`
+wherever it exists (inside scripts/vcan-vm); otherwise those tests skip with the reason.
+Set HIL_REQUIRE_VCAN=1 to turn such a skip into a failure (the CI's VM lane does).
+"""
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from drivers.bus import BusConfig, open_bus, vcan0_present
+
+_ports = itertools.count(43200 + (os.getpid() % 500) * 4)
+
+
+def pytest_configure(config):
+    config._hil_bus_counts = {}
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    counts = config._hil_bus_counts
+    if counts:
+        text = ", ".join(f"{k}: {v} tests" for k, v in sorted(counts.items()))
+        terminalreporter.write_line(f"buses exercised: {text}")
+
+
+BUS_KINDS = ["udp_multicast", "socketcan"]
+
+
+@pytest.fixture(params=BUS_KINDS)
+def bus_args(request):
+    """Command-line bus options for a rig subprocess and a matching BusConfig for the test side."""
+    kind = request.param
+    if kind == "socketcan":
+        if not vcan0_present():
+            if os.environ.get("HIL_REQUIRE_VCAN") == "1":
+                pytest.fail("vcan0 is required in this lane but does not exist")
+            pytest.skip("no vcan0 on this machine (the kernel has no CAN); runs inside scripts/vcan-vm")
+        args, cfg = ["-i", "socketcan", "-c", "vcan0"], BusConfig("socketcan", "vcan0")
+    else:
+        if os.environ.get("HIL_REQUIRE_VCAN") == "1" and os.environ.get("HIL_VCAN_ONLY") == "1":
+            pytest.skip("vcan-only lane")
+        port = next(_ports)
+        args = ["-i", "udp_multicast", "-c", "239.74.163.2", "--bus-opt", f"port={port}"]
+        cfg = BusConfig("udp_multicast", "239.74.163.2", None, {"port": port})
+    counts = request.config._hil_bus_counts
+    counts[f"{kind}"] = counts.get(kind, 0) + 1
+    return args, cfg
+
+
+@pytest.fixture
+def test_bus(bus_args):
+    bus = open_bus(bus_args[1])
+    yield bus
+    bus.shutdown()
+
+
+class Proc:
+    def __init__(self, argv: list[str]):
+        self.argv = argv
+        self.p = subprocess.Popen([sys.executable, "-m", "hil.cli", *argv], stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True)
+        self.output = ""
+
+    def stop(self, sig=signal.SIGTERM, timeout: float = 30.0) -> str:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+        try:
+            out, _ = self.p.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            out, _ = self.p.communicate()
+        self.output += out or ""
+        return self.output
+
+    def summary(self) -> dict:
+        import json
+        for line in self.output.splitlines():
+            if line.startswith("rig summary "):
+                return json.loads(line[len("rig summary "):])
+        raise AssertionError(f"no summary in output:\n{self.output}")
+
+
+@pytest.fixture
+def start_process():
+    procs: list[Proc] = []
+
+    def start(*argv: str) -> Proc:
+        p = Proc(list(argv))
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        if p.p.poll() is None:
+            p.p.kill()
+            p.p.wait()

@@ -1,0 +1,123 @@
+"""`hil rig` as a real subprocess on a real bus; the test plays the controller."""
+import math
+import signal
+import time
+
+import can
+import pytest
+
+from drivers.devices import RigLink
+from drivers.protocol import DriveFlags, EncoderStatus, RigState
+from tests.helpers import ENABLE, lockstep_exchange, wait_for
+
+
+def start_rig(start_process, bus_args, *extra):
+    return start_process("rig", *bus_args[0], *extra)
+
+
+def first_contact(link, timeout=60.0):
+    assert wait_for(lambda: link.encoder.last is not None and link.psd.last is not None, timeout, link), \
+        "the rig never sent ENCODER and PSD_ANGLE"
+
+
+def lockstep_run(start_process, bus_args, test_bus, steps=300, current=10.0):
+    rig = start_rig(start_process, bus_args, "--lockstep", "--scenario", "nominal")
+    link = RigLink(test_bus)
+    first_contact(link)
+    trace = []
+    for k in range(steps):
+        f = lockstep_exchange(link, current if k < steps // 2 else -current, ENABLE, k)
+        trace.append((f.position_counts, link.psd.last.sway_angle, f.status))
+    rig.stop()
+    return trace, rig
+
+
+def test_lockstep_moves_trolley_and_pendulum_and_is_repeatable(start_process, bus_args, test_bus):
+    a, rig = lockstep_run(start_process, bus_args, test_bus)
+    summary = rig.summary()
+    assert summary["plant_steps"] == 300 and summary["frames_rejected"]["bad_crc"] == 0
+    counts = [c for c, _, _ in a]
+    sway = [s for _, s, _ in a]
+    assert counts[149] - counts[0] > 1000            # positive current moved the trolley forward
+    assert min(sway) < -1e-3                          # and the load swung back (eq. 2)
+    assert all(st & EncoderStatus.DRIVE_ENABLED for *_, st in a)
+    b, _ = lockstep_run(start_process, bus_args, test_bus)
+    assert a == b                                      # bit-for-bit across two runs
+
+
+def test_watchdog_trips_and_latches_until_fault_reset(start_process, bus_args, test_bus):
+    rig = start_rig(start_process, bus_args, "--watchdog-ms", "20")
+    link = RigLink(test_bus)
+    first_contact(link)
+    # keep it enabled for a while at 1 kHz-ish, then go silent
+    t_end = time.monotonic() + 0.5
+    k = 0
+    while time.monotonic() < t_end:
+        link.drive.command(0.5, ENABLE, k)
+        k += 1
+        link.poll(time.monotonic(), timeout=0.001)
+    assert link.drive.enabled
+    t_last = time.monotonic()
+    assert wait_for(lambda: link.drive.fault, 5.0, link, step=0.0005)
+    tripped_seen = link.encoder.t_last
+    assert link.encoder.last.status & EncoderStatus.WATCHDOG_TRIPPED
+    # the ENCODER frame that first shows the fault came within watchdog + 5 ms (+ one frame period)
+    assert tripped_seen - t_last < 0.020 + 0.005 + 0.002 + 0.010   # generous: includes bus latency
+    # enabling again without FAULT_RESET does nothing
+    for j in range(20):
+        link.drive.command(0.5, ENABLE, k + j)
+        link.poll(time.monotonic(), timeout=0.002)
+    assert link.drive.fault and not link.drive.enabled
+    link.drive.command(0.0, int(DriveFlags.FAULT_RESET), k + 30)
+    assert wait_for(lambda: not link.drive.fault, 2.0, link)
+    link.drive.command(0.0, 0, k + 31)
+    rig.stop()
+    assert rig.p.returncode == 0
+
+
+def test_quick_stop_disables_at_once(start_process, bus_args, test_bus):
+    rig = start_rig(start_process, bus_args, "--lockstep")
+    link = RigLink(test_bus)
+    first_contact(link)
+    for k in range(50):
+        f = lockstep_exchange(link, 5.0, ENABLE, k)
+    assert f.status & EncoderStatus.DRIVE_ENABLED
+    f = lockstep_exchange(link, 5.0, ENABLE | DriveFlags.QUICK_STOP, 50)
+    assert not f.status & EncoderStatus.DRIVE_ENABLED
+    f = lockstep_exchange(link, 5.0, ENABLE | DriveFlags.QUICK_STOP, 51)   # held: stays disabled
+    assert not f.status & EncoderStatus.DRIVE_ENABLED
+    rig.stop()
+
+
+def test_junk_flood_does_not_stop_the_rig_serving_a_valid_controller(start_process, bus_args, test_bus):
+    import random
+    rig = start_rig(start_process, bus_args, "--lockstep")
+    link = RigLink(test_bus)
+    first_contact(link)
+    rnd = random.Random(5)
+    junk = 0
+    for k in range(200):
+        for _ in range(10):       # ~10 junk frames per valid command, random ids and payloads
+            cid = rnd.choice([0x110, 0x120, rnd.randrange(0x800)])
+            data = bytes(rnd.randrange(256) for _ in range(rnd.randrange(9)))
+            try:
+                test_bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+                junk += 1
+            except can.CanError:
+                pass
+        lockstep_exchange(link, 1.0, ENABLE, k)
+    rig.stop()
+    s = rig.summary()
+    assert s["plant_steps"] == 200
+    assert sum(s["frames_rejected"].values()) > 100     # the junk on our ids was seen and rejected
+    assert s["final_state"] in ("DISABLED", "ENABLED")
+
+
+def test_realtime_encoder_rate_within_one_percent(start_process, bus_args, test_bus):
+    if bus_args[0][1] == "socketcan":
+        pytest.skip("timing is not meaningful under emulation")
+    rig = start_rig(start_process, bus_args, "--duration", "10")
+    rig.p.wait(timeout=60)
+    rig.stop()
+    s = rig.summary()
+    assert s["encoder_rate_hz"] == pytest.approx(1000.0, rel=0.01)

@@ -1,0 +1,216 @@
+"""`hil rig`: the virtual rig as its own process on the bus (docs/protocol.md).
+
+Wires the pure plant, sensors and drive model to the bus; nothing physical is computed here.
+Lockstep mode: the plant advances exactly one control period per valid DRIVE_CMD while the
+drive is ENABLED and answers at once (PSD_ANGLE then ENCODER), so runs are deterministic.
+Real-time mode: the plant follows the wall clock in fixed steps of the encoder period.
+Scenario times (disturbance start) count from the first ENABLE.
+"""
+from __future__ import annotations
+
+import json
+import math
+import signal
+import statistics
+import time
+from dataclasses import dataclass
+
+import can
+
+from drivers.protocol import Codec, DriveCmd, FaultCode, ProtocolConfig, PsdStatus, Rejection, RigState
+from hil.config import ExperimentConfig
+from virtual_rig.drive import DriveConfig, DriveModel
+from virtual_rig.plant import CranePlant
+from virtual_rig.sensors import PsdCamera, encoder_counts
+
+
+@dataclass(frozen=True)
+class RigRunConfig:
+    lockstep: bool = False
+    drive: DriveConfig = DriveConfig()
+    protocol: ProtocolConfig = ProtocolConfig()
+    status_period_s: float = 0.1          # RIG_STATUS at 10 Hz
+    handshake_period_s: float = 0.05      # lockstep: re-send the first measurement until the first DRIVE_CMD
+    inject_fault_at: float | None = None  # [s] after the first ENABLE
+    duration: float | None = None         # stop by itself after this many seconds [s]
+
+
+class RigProcess:
+    def __init__(self, exp: ExperimentConfig, run: RigRunConfig, bus: can.BusABC):
+        self.exp, self.run_cfg, self.bus = exp, run, bus
+        self.plant = CranePlant(exp.rig, exp.disturbances)
+        self.camera = PsdCamera(exp.psd)
+        self.drive = DriveModel(run.drive, exp.rig.travel_min, exp.rig.travel_max)
+        self.codec = Codec(run.protocol)
+        self.stop_requested = False
+        self.steps = 0
+        self.overruns = 0
+        self.step_cost_ns: list[int] = []
+        self.encoder_frames = 0
+        self.send_errors = 0
+        self.t_enable: float | None = None   # wall time of the first ENABLE (real-time)
+
+    # -- frames out ----------------------------------------------------------
+    def _send(self, enc) -> None:
+        can_id, data = enc
+        try:
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        except can.CanError:
+            self.send_errors += 1
+
+    def _send_psd(self, sample) -> None:
+        status = (PsdStatus.VALID if sample.valid else 0) | (PsdStatus.OUT_OF_RANGE if sample.out_of_range else 0)
+        self._send(self.codec.encode_psd(sample.angle_urad, int(status)))
+
+    def _send_encoder(self) -> None:
+        self._send(self.codec.encode_encoder(encoder_counts(self.exp.encoder, self.plant.state.q),
+                                             self.drive.encoder_status, self.drive.echo))
+        self.encoder_frames += 1
+
+    def _send_status(self) -> None:
+        self._send(self.codec.encode_rig_status(int(self.drive.state), int(self.drive.fault_code),
+                                                self.drive.current, self.codec.stats.rejected_total))
+
+    # -- frames in -----------------------------------------------------------
+    def _on_frame(self, msg: can.Message, now: float):
+        f = self.codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame)
+        if isinstance(f, DriveCmd):
+            was = self.drive.state
+            self.drive.on_command(f.current_cmd, f.flags, f.counter, now)
+            if self.drive.state == RigState.ENABLED and was != RigState.ENABLED and self.t_enable is None:
+                self.t_enable = now
+                self.plant.state.t = 0.0      # scenario times count from the first ENABLE
+            return f
+        return f if isinstance(f, Rejection) else None
+
+    def _step_plant(self, dt: float) -> None:
+        i = self.drive.output(self.plant.trolley_position, self.plant.state.at_stop)
+        t0 = time.perf_counter_ns()
+        self.plant.step(i, dt)
+        self.step_cost_ns.append(time.perf_counter_ns() - t0)
+        self.steps += 1
+        inj = self.run_cfg.inject_fault_at
+        if inj is not None and self.t_enable is not None and self.plant.state.t >= inj \
+                and self.drive.fault_code == FaultCode.NONE:
+            self.drive.fault(FaultCode.INJECTED)
+
+    # -- loops ---------------------------------------------------------------
+    def run(self) -> dict:
+        self.camera.update(0.0, self.plant.state.theta)
+        self._send_status()
+        t_start = time.monotonic()
+        try:
+            if self.run_cfg.lockstep:
+                self._run_lockstep(t_start)
+            else:
+                self._run_realtime(t_start)
+        finally:
+            self.drive.state = RigState.DISABLED if self.drive.state != RigState.FAULT else self.drive.state
+            self.drive.current_cmd = 0.0
+        return self.summary(time.monotonic() - t_start)
+
+    def _expired(self, t_start: float, now: float) -> bool:
+        d = self.run_cfg.duration
+        return self.stop_requested or (d is not None and now - t_start >= d)
+
+    def _run_lockstep(self, t_start: float) -> None:
+        dt = self.exp.dt
+        started = False
+        next_hello = 0.0
+        steps_per_status = max(1, round(self.run_cfg.status_period_s / dt))
+        while True:
+            now = time.monotonic()
+            if self._expired(t_start, now):
+                return
+            if not started and now >= next_hello:     # handshake: the first measurement, until answered
+                self._send_psd(self.camera.latest)
+                self._send_encoder()
+                self._send_status()
+                next_hello = now + self.run_cfg.handshake_period_s
+            msg = self.bus.recv(0.02)
+            if msg is None:
+                continue
+            f = self._on_frame(msg, time.monotonic())
+            if not isinstance(f, DriveCmd):
+                continue
+            started = True
+            new = None
+            if self.drive.state == RigState.ENABLED:
+                self._step_plant(dt)
+                new = self.camera.update(self.plant.state.t, self.plant.state.theta)
+            if new is not None:
+                self._send_psd(new)
+            self._send_encoder()
+            if self.steps % steps_per_status == 0:
+                self._send_status()
+
+    def _run_realtime(self, t_start: float) -> None:
+        period = 1.0 / self.exp.encoder.rate_hz
+        next_status = t_start
+        k = 0
+        while True:
+            deadline = t_start + k * period
+            now = time.monotonic()
+            while now < deadline:                       # sleep, then spin the last 0.3 ms
+                if deadline - now > 3e-4:
+                    time.sleep(deadline - now - 3e-4)
+                now = time.monotonic()
+            if self._expired(t_start, now):
+                return
+            if now - deadline > period:
+                self.overruns += 1
+            for _ in range(2000):                       # drain, bounded so a flood cannot stall us
+                msg = self.bus.recv(0.0)
+                if msg is None:
+                    break
+                self._on_frame(msg, now)
+            self.drive.check_watchdog(now)
+            if k > 0:
+                self._step_plant(period)
+            sample = self.camera.update(k * period, self.plant.state.theta)
+            if sample is not None:
+                self._send_psd(sample)
+            self._send_encoder()
+            if now >= next_status:
+                self._send_status()
+                next_status += self.run_cfg.status_period_s
+            k += 1
+
+    def summary(self, wall: float) -> dict:
+        cost = sorted(self.step_cost_ns)
+        s = self.codec.stats
+        return {
+            "mode": "lockstep" if self.run_cfg.lockstep else "realtime",
+            "wall_s": round(wall, 3),
+            "plant_steps": self.steps,
+            "encoder_frames": self.encoder_frames,
+            "encoder_rate_hz": round(self.encoder_frames / wall, 2) if wall > 0 else 0.0,
+            "overruns": self.overruns,
+            "step_cost_us_median": round(statistics.median(cost) / 1000, 2) if cost else None,
+            "step_cost_us_p99": round(cost[int(0.99 * (len(cost) - 1))] / 1000, 2) if cost else None,
+            "frames_accepted": s.accepted,
+            "frames_rejected": dict(s.rejected),
+            "frames_lost": s.lost,
+            "frames_ignored": s.ignored,
+            "send_errors": self.send_errors,
+            "final_state": RigState(self.drive.state).name,
+            "fault_code": FaultCode(self.drive.fault_code).name,
+        }
+
+
+def serve(exp: ExperimentConfig, run: RigRunConfig, bus: can.BusABC, out=print) -> dict:
+    """Run until SIGINT/SIGTERM (or `duration`), then close the bus and print the summary as one JSON line."""
+    rig = RigProcess(exp, run, bus)
+
+    def stop(signum, frame):
+        rig.stop_requested = True
+
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        summary = rig.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        bus.shutdown()
+    out("rig summary " + json.dumps(summary))
+    return summary
