@@ -1,0 +1,96 @@
+import cantools
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pathlib import Path
+
+from drivers.protocol import (Codec, DriveCmd, EncoderFrame, ProtocolConfig, PsdFrame, Reason, Rejection,
+                              RigStatusFrame, crc8, frame_crc)
+from controller.errors import ConfigError
+
+DBC = cantools.database.load_file(str(Path(__file__).parents[2] / "drivers" / "crane.dbc"))
+
+
+def test_crc_check_value():
+    assert crc8(b"123456789") == 0x4B
+    assert frame_crc(0x0201, b"\x00" * 7) == crc8(b"\x01\x02" + b"\x00" * 7)
+
+
+@given(st.integers(-32768, 32767), st.integers(0, 7), st.integers(0, 0xFFFF))
+def test_drive_cmd_round_trip_and_dbc_agreement(ma, flags, cycle):
+    tx, rx = Codec(), Codec()
+    can_id, data = tx.encode_drive_cmd(ma / 1000, flags, cycle)
+    f = rx.decode(can_id, data)
+    assert f == DriveCmd(ma * 0.001, flags, cycle, 0)
+    d = DBC.decode_message(can_id, data)
+    assert d["current_cmd"] == pytest.approx(ma / 1000, abs=1e-9)
+    assert (d["enable"], d["fault_reset"], d["quick_stop"]) == (flags & 1, flags >> 1 & 1, flags >> 2 & 1)
+    assert d["cycle"] == cycle and d["counter"] == data[6] and d["crc"] == data[7]
+
+
+@given(st.integers(-2**31, 2**31 - 1), st.integers(0, 0x1F), st.integers(0, 255))
+def test_encoder_round_trip_and_dbc_agreement(counts, status, echo):
+    can_id, data = Codec().encode_encoder(counts, status, echo)
+    assert Codec().decode(can_id, data) == EncoderFrame(counts, status, echo, 0)
+    d = DBC.decode_message(can_id, data)
+    assert d["position"] == counts and d["echo"] == echo
+    assert d["drive_enabled"] == status & 1 and d["travel_limit"] == status >> 4 & 1
+
+
+@given(st.integers(-3_141_593, 3_141_593), st.integers(0, 3))
+def test_psd_round_trip_and_dbc_agreement(urad, status):
+    can_id, data = Codec().encode_psd(urad, status)
+    f = Codec().decode(can_id, data)
+    assert f == PsdFrame(urad * 1e-6, status, 0)
+    assert DBC.decode_message(can_id, data)["sway_angle"] == pytest.approx(urad * 1e-6, abs=1e-12)
+
+
+@given(st.integers(0, 3), st.integers(0, 255), st.integers(-32768, 32767), st.integers(0, 0xFFFF))
+def test_rig_status_round_trip_and_dbc_agreement(state, fault, ma, rejected):
+    can_id, data = Codec().encode_rig_status(state, fault, ma / 1000, rejected)
+    assert Codec().decode(can_id, data) == RigStatusFrame(state, fault, ma * 0.001, rejected, 0)
+    d = DBC.decode_message(can_id, data, decode_choices=False)
+    assert (d["state"], d["fault_code"], d["rejected_frames"]) == (state, fault, rejected)
+
+
+def test_each_rejection_reason_is_typed_and_counted():
+    tx, rx = Codec(), Codec()
+    can_id, good = tx.encode_encoder(5, 1, 0)
+    assert isinstance(rx.decode(can_id, good[:7]), Rejection)
+    bad = bytearray(good)
+    bad[0] ^= 1
+    r = rx.decode(can_id, bytes(bad))
+    assert r.reason == Reason.BAD_CRC
+    assert isinstance(rx.decode(can_id, good), EncoderFrame)
+    assert rx.decode(can_id, good).reason == Reason.STALE_COUNTER      # same counter again
+    _, oor = tx.encode_psd(4_000_000, 1)
+    assert rx.decode(0x121, oor).reason == Reason.OUT_OF_RANGE
+    assert rx.decode(can_id, good, is_extended=True).reason == Reason.WRONG_FORMAT
+    assert rx.decode(0x555, b"\x00" * 8) is None and rx.stats.ignored == 1
+    assert rx.stats.rejected == {"wrong_length": 1, "bad_crc": 1, "stale_counter": 1, "out_of_range": 1,
+                                 "wrong_format": 1}
+    assert rx.stats.accepted == 1
+
+
+def test_counter_wraps_and_gaps_count_lost_frames():
+    tx, rx = Codec(), Codec()
+    frames = [tx.encode_drive_cmd(0.0, 0, k) for k in range(600)]
+    for k, (cid, data) in enumerate(frames):
+        if k % 100 == 7:
+            continue                 # lose one in a hundred
+        assert isinstance(rx.decode(cid, data), DriveCmd)
+    assert frames[256][1][6] == 0     # 255 wrapped to 0
+    assert rx.stats.lost == 6 and rx.stats.rejected_total == 0
+
+
+def test_current_saturates_in_int16():
+    cid, data = Codec().encode_drive_cmd(100.0, 1, 0)
+    assert Codec().decode(cid, data).current_cmd == pytest.approx(32.767)
+
+
+def test_ids_are_configurable_and_validated():
+    c = Codec(ProtocolConfig(drive_cmd_id=0x200))
+    cid, data = c.encode_drive_cmd(1.0, 1, 0)
+    assert cid == 0x200 and isinstance(Codec(ProtocolConfig(drive_cmd_id=0x200)).decode(cid, data), DriveCmd)
+    with pytest.raises(ConfigError, match="drive_cmd_id"):
+        ProtocolConfig(drive_cmd_id=0x800)
