@@ -100,7 +100,7 @@ class MotorDrive(_Sampled):
 class RigLink:
     def __init__(self, bus: can.BusABC, protocol: ProtocolConfig = ProtocolConfig(), encoder: Encoder | None = None):
         self.bus = bus
-        self.codec = Codec(protocol)
+        self.codec = Codec(protocol, role="controller")
         self.encoder = encoder or Encoder()
         self.psd = PsdCamera()
         self.drive = MotorDrive(self)

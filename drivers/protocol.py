@@ -180,13 +180,21 @@ class LinkStats:
 class Codec:
     """Encoder/decoder for one node: a transmit counter and a receive tracker per identifier."""
 
-    def __init__(self, cfg: ProtocolConfig = ProtocolConfig()):
+    def __init__(self, cfg: ProtocolConfig = ProtocolConfig(), role: str | None = None):
+        """role "rig" decodes only DRIVE_CMD, "controller" only the rig's frames (a node's own frames,
+        looped back by udp_multicast, are then ignored); None decodes all four."""
         self.cfg = cfg
         self._tx = {}
         self._rx_last: dict[int, int] = {}
         self.stats = LinkStats()
         self._decoders = {cfg.drive_cmd_id: self._dec_drive, cfg.encoder_id: self._dec_encoder,
                           cfg.psd_angle_id: self._dec_psd, cfg.rig_status_id: self._dec_status}
+        if role == "rig":
+            self._decoders = {cfg.drive_cmd_id: self._dec_drive}
+        elif role == "controller":
+            del self._decoders[cfg.drive_cmd_id]
+        elif role is not None:
+            raise ValueError(f"role = {role!r}: expected 'rig', 'controller' or None")
 
     # -- encoding ------------------------------------------------------------
     def _seal(self, can_id: int, body6: bytes) -> bytes:

@@ -41,7 +41,7 @@ class RigProcess:
         self.plant = CranePlant(exp.rig, exp.disturbances)
         self.camera = PsdCamera(exp.psd)
         self.drive = DriveModel(run.drive, exp.rig.travel_min, exp.rig.travel_max)
-        self.codec = Codec(run.protocol)
+        self.codec = Codec(run.protocol, role="rig")
         self.stop_requested = False
         self.steps = 0
         self.overruns = 0
