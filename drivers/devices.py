@@ -26,6 +26,10 @@ class _Sampled:
         """Seconds since the last valid frame (inf before the first)."""
         return math.inf if self.t_last is None else now - self.t_last
 
+    def on_frame(self, f, now: float) -> None:
+        self.last, self.t_last = f, now
+        self.frames += 1
+
 
 class Encoder(_Sampled):
     def __init__(self, counts_per_rev: int = 16384, gear_ratio: float = 50.0, linkage: Linkage = Linkage()):
@@ -33,10 +37,6 @@ class Encoder(_Sampled):
         self.rad_per_count = 2 * math.pi / (counts_per_rev * gear_ratio)
         self.linkage = linkage
         self.last: EncoderFrame | None = None
-
-    def on_frame(self, f: EncoderFrame, now: float) -> None:
-        self.last, self.t_last = f, now
-        self.frames += 1
 
     @property
     def counts(self) -> int:
@@ -55,10 +55,6 @@ class PsdCamera(_Sampled):
     def __init__(self) -> None:
         super().__init__()
         self.last: PsdFrame | None = None
-
-    def on_frame(self, f: PsdFrame, now: float) -> None:
-        self.last, self.t_last = f, now
-        self.frames += 1
 
     @property
     def sway_angle(self) -> float:
