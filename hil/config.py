@@ -20,6 +20,44 @@ from virtual_rig.sensors import EncoderConfig, PsdConfig
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The controller process's safety supervisor (hil/control.py). Any of these stops the run safely."""
+    sensor_timeout_periods: float = 5.0   # encoder or PSD silent longer than this many control periods
+    lockstep_timeout_s: float = 10.0      # lockstep: no ENCODER echo within this (a slow rig is not a fault)
+    first_contact_timeout_s: float = 30.0  # no sensor frames at all after start-up
+    enable_timeout_s: float = 1.0         # drive does not report ENABLED after the first ENABLE command
+    position_min: float = 0.15            # soft limits on trolley_position [m]
+    position_max: float = 1.45
+    sway_limit_deg: float = 20.0          # |sway_angle| beyond this [deg]
+
+    def __post_init__(self) -> None:
+        require(self.sensor_timeout_periods >= 1.0, "safety.sensor_timeout_periods", self.sensor_timeout_periods,
+                "must be >= 1 control period")
+        for name in ("lockstep_timeout_s", "first_contact_timeout_s", "enable_timeout_s"):
+            require(getattr(self, name) > 0, f"safety.{name}", getattr(self, name), "must be > 0 s")
+        require(self.position_min < self.position_max, "safety.position_min/position_max",
+                (self.position_min, self.position_max), "position_min must be below position_max")
+        require(0 < self.sway_limit_deg <= 90, "safety.sway_limit_deg", self.sway_limit_deg, "must be in (0, 90] deg")
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """OS real-time set-up of the controller process; each step is skipped with a warning where not permitted."""
+    sched_priority: int = 80     # SCHED_FIFO priority 1..99; 0 keeps the normal scheduler
+    cpu: int = -1                # pin the process to this CPU; -1 leaves the affinity alone
+    lock_memory: bool = True     # mlockall(MCL_CURRENT | MCL_FUTURE)
+    freeze_gc: bool = True       # gc.freeze() + gc.disable() for the run
+    spin_us: float = 100.0       # busy-wait the last part of each period [us] (both processes spin: keep it short)
+    gil_switch_us: float = 100.0  # sys.setswitchinterval for the run; 0 keeps CPython's 5 ms
+
+    def __post_init__(self) -> None:
+        require(0 <= self.sched_priority <= 99, "realtime.sched_priority", self.sched_priority, "must be in [0, 99]")
+        require(self.cpu >= -1, "realtime.cpu", self.cpu, "must be a CPU number or -1")
+        require(0 <= self.spin_us <= 5000, "realtime.spin_us", self.spin_us, "must be in [0, 5000] us")
+        require(0 <= self.gil_switch_us <= 5000, "realtime.gil_switch_us", self.gil_switch_us, "must be in [0, 5000] us")
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     scenario: str = "paper"
     control_rate_hz: float = 1000.0
@@ -29,6 +67,8 @@ class ExperimentConfig:
     disturbances: DisturbanceConfig = DisturbanceConfig()
     encoder: EncoderConfig = EncoderConfig()
     psd: PsdConfig = PsdConfig()
+    safety: SafetyConfig = SafetyConfig()
+    realtime: RealtimeConfig = RealtimeConfig()
 
     def __post_init__(self) -> None:
         require(100.0 <= self.control_rate_hz <= 10000.0, "control_rate_hz", self.control_rate_hz,
@@ -47,6 +87,11 @@ class ExperimentConfig:
                 and self.encoder.gear_ratio == self.controller.nominal.gear_ratio,
                 "encoder.counts_per_rev/gear_ratio", (self.encoder.counts_per_rev, self.encoder.gear_ratio),
                 "must match controller.nominal.counts_per_rev/gear_ratio (both sides scale the same counts)")
+
+        slowest = min(self.encoder.rate_hz, self.psd.rate_hz)
+        require(self.safety.sensor_timeout_periods / self.control_rate_hz > 1.0 / slowest,
+                "safety.sensor_timeout_periods", self.safety.sensor_timeout_periods,
+                f"is shorter than one period of the slowest sensor ({slowest} Hz): every frame gap would stop the run")
 
     @property
     def dt(self) -> float:

@@ -70,3 +70,25 @@ def write_plots(path: Path, runs: dict[int, dict[str, np.ndarray]]) -> Path | No
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def timing_text(t: dict) -> str:
+    """The loop's timing figures from result.json, as a few lines."""
+    def q(d, keys):
+        return "  ".join(f"{k} {d[k]:.1f}" if d.get(k) is not None else f"{k} -" for k in keys)
+    lines = [f"timing ({t['mode']}, {t['rate_hz']:g} Hz, {t['cycles']} cycles in {t.get('wall_s') or 0:.2f} s):"]
+    if t["mode"] == "realtime":
+        lines.append(f"  wake-up jitter [us]: {q(t['wake_jitter_us'], ('median', 'p99', 'p99.9', 'max'))}"
+                     f"   overruns {t['overruns']}")
+    lines.append(f"  cycle compute [us]:  {q(t['compute_us'], ('median', 'p99', 'max'))}")
+    lines.append(f"  DRIVE_CMD->ENCODER latency [us]: {q(t['latency_us'], ('median', 'p99', 'max'))}"
+                 f"   ({t['latency_us']['measured']} echoes)")
+    return "\n".join(lines)
+
+
+def frames_text(result: dict) -> str:
+    rej = {k: v for k, v in result["frames_rejected"].items() if v}
+    return (f"frames: {result['frames_accepted']} accepted, {result['frames_lost']} lost, "
+            f"rejected {sum(rej.values())}" + (f" {rej}" if rej else "") +
+            f", bus.log {result['bus_log']['frames_written']} frames"
+            + ("" if result["bus_log"]["complete"] else f" (INCOMPLETE: {result['bus_log']})"))

@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -63,29 +64,63 @@ def test_bus(bus_args):
 
 
 class Proc:
+    """A `python -m hil.cli ...` subprocess; its output is collected line by line as it comes."""
+
     def __init__(self, argv: list[str]):
         self.argv = argv
         self.p = subprocess.Popen([sys.executable, "-m", "hil.cli", *argv], stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True)
-        self.output = ""
+                                  stderr=subprocess.STDOUT, text=True, bufsize=1)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.p.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    @property
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_line(self, pred, timeout: float) -> str:
+        """The first output line for which pred(line) holds; fails after `timeout` s or when the process ends."""
+        end = time.monotonic() + timeout
+        seen = 0
+        while time.monotonic() < end:
+            lines = self.lines
+            for line in lines[seen:]:
+                if pred(line):
+                    return line
+            seen = len(lines)
+            if self.p.poll() is not None and not self._reader.is_alive():
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no such line from {self.argv} within {timeout} s; output:\n{self.output}")
 
     def stop(self, sig=signal.SIGTERM, timeout: float = 30.0) -> str:
         if self.p.poll() is None:
             self.p.send_signal(sig)
         try:
-            out, _ = self.p.communicate(timeout=timeout)
+            self.p.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             self.p.kill()
-            out, _ = self.p.communicate()
-        self.output += out or ""
+            self.p.wait()
+        self._reader.join(timeout=10)
         return self.output
 
     def summary(self) -> dict:
         import json
-        for line in self.output.splitlines():
+        for line in self.lines:
             if line.startswith("rig summary "):
                 return json.loads(line[len("rig summary "):])
         raise AssertionError(f"no summary in output:\n{self.output}")
+
+
+def progress_time(line: str) -> float | None:
+    """Simulation time of a `progress t=...` line, else None."""
+    if not line.startswith("progress t="):
+        return None
+    return float(line.split("t=")[1].split()[0])
 
 
 @pytest.fixture

@@ -19,6 +19,7 @@ import can
 
 from drivers.protocol import Codec, DriveCmd, FaultCode, ProtocolConfig, PsdStatus, Rejection, RigState
 from hil.config import ExperimentConfig
+from hil.realtime import apply_realtime, restore_realtime, wait_until
 from virtual_rig.drive import DriveConfig, DriveModel
 from virtual_rig.plant import CranePlant
 from virtual_rig.sensors import PsdCamera, encoder_counts
@@ -49,6 +50,10 @@ class RigProcess:
         self.encoder_frames = 0
         self.send_errors = 0
         self.t_enable: float | None = None   # wall time of the first ENABLE (real-time)
+        self.last_flags: int | None = None    # DriveFlags of the last valid DRIVE_CMD
+        self.state_at_exit: str | None = None
+        self.realtime_report: list[str] = []
+        self._status_sent: tuple | None = None
 
     # -- frames out ----------------------------------------------------------
     def _send(self, enc) -> None:
@@ -67,7 +72,13 @@ class RigProcess:
                                              self.drive.encoder_status, self.drive.echo))
         self.encoder_frames += 1
 
+    def _status_if_changed(self) -> None:
+        """RIG_STATUS at once on a state change (the periodic one may be up to 100 ms away)."""
+        if (self.drive.state, self.drive.fault_code) != self._status_sent:
+            self._send_status()
+
     def _send_status(self) -> None:
+        self._status_sent = (self.drive.state, self.drive.fault_code)
         self._send(self.codec.encode_rig_status(int(self.drive.state), int(self.drive.fault_code),
                                                 self.drive.current, self.codec.stats.rejected_total))
 
@@ -76,6 +87,7 @@ class RigProcess:
         f = self.codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame)
         if isinstance(f, DriveCmd):
             was = self.drive.state
+            self.last_flags = f.flags
             self.drive.on_command(f.current_cmd, f.flags, f.counter, now)
             if self.drive.state == RigState.ENABLED and was != RigState.ENABLED and self.t_enable is None:
                 self.t_enable = now
@@ -98,6 +110,8 @@ class RigProcess:
     def run(self) -> dict:
         self.camera.update(0.0, self.plant.state.theta)
         self._send_status()
+        rt = None if self.run_cfg.lockstep else apply_realtime(self.exp.realtime)
+        self.realtime_report = rt.report if rt else []
         t_start = time.monotonic()
         try:
             if self.run_cfg.lockstep:
@@ -105,6 +119,9 @@ class RigProcess:
             else:
                 self._run_realtime(t_start)
         finally:
+            if rt is not None:
+                restore_realtime(rt)
+            self.state_at_exit = RigState(self.drive.state).name   # as the controller left it
             self.drive.state = RigState.DISABLED if self.drive.state != RigState.FAULT else self.drive.state
             self.drive.current_cmd = 0.0
         return self.summary(time.monotonic() - t_start)
@@ -140,21 +157,19 @@ class RigProcess:
                 new = self.camera.update(self.plant.state.t, self.plant.state.theta)
             if new is not None:
                 self._send_psd(new)
+            self._status_if_changed()
             self._send_encoder()
             if self.steps % steps_per_status == 0:
                 self._send_status()
 
     def _run_realtime(self, t_start: float) -> None:
         period = 1.0 / self.exp.encoder.rate_hz
+        spin = self.exp.realtime.spin_us * 1e-6
         next_status = t_start
         k = 0
         while True:
             deadline = t_start + k * period
-            now = time.monotonic()
-            while now < deadline:                       # sleep, then spin the last 0.3 ms
-                if deadline - now > 3e-4:
-                    time.sleep(deadline - now - 3e-4)
-                now = time.monotonic()
+            now = wait_until(deadline, spin)
             if self._expired(t_start, now):
                 return
             if now - deadline > period:
@@ -170,6 +185,7 @@ class RigProcess:
             sample = self.camera.update(k * period, self.plant.state.theta)
             if sample is not None:
                 self._send_psd(sample)
+            self._status_if_changed()
             self._send_encoder()
             if now >= next_status:
                 self._send_status()
@@ -194,6 +210,9 @@ class RigProcess:
             "frames_ignored": s.ignored,
             "send_errors": self.send_errors,
             "final_state": RigState(self.drive.state).name,
+            "state_at_exit": self.state_at_exit,
+            "last_command_flags": self.last_flags,
+            "realtime": self.realtime_report,
             "fault_code": FaultCode(self.drive.fault_code).name,
         }
 

@@ -13,8 +13,8 @@ def add_config_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", help="named rig scenario (default: paper)")
 
 
-def config_from_args(args) -> ExperimentConfig:
-    over = {}
+def config_from_args(args, extra: dict | None = None) -> ExperimentConfig:
+    over = dict(extra or {})
     if getattr(args, "scenario", None):
         over["scenario"] = args.scenario
     return load_config(args.config, over)

@@ -1,14 +1,12 @@
-"""`hil control --case N --lockstep`: the controller process on the bus."""
+"""`hil control --case N [--lockstep]`: the controller process on the bus."""
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
-from controller.errors import ConfigError
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
-from drivers.devices import RigLink
 from hil.commands.common import add_config_options, config_from_args, parse_cases
-from hil.control import ControlRunConfig, run_control
+from hil.control import ControlRunConfig
+from hil.session import default_run_dir, run_control
 
 
 def add_subparser(sub) -> None:
@@ -16,23 +14,33 @@ def add_subparser(sub) -> None:
     add_bus_options(p)
     add_config_options(p)
     p.add_argument("--case", default="5", help="control case 1-5 (default 5)")
-    p.add_argument("--lockstep", action="store_true", help="against `hil rig --lockstep` (required for now)")
+    p.add_argument("--duration", type=float, metavar="S", help="experiment length [s] (default 15, the paper's)")
+    p.add_argument("--rate", type=float, metavar="HZ", help="control rate [Hz] (default 1000)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="against `hil rig --lockstep`: as fast as the bus allows, bit-identical runs")
+    p.add_argument("--fault-reset", action="store_true", help="clear a latched rig FAULT before the run")
     p.add_argument("--run-dir", help="folder for the recording (default runs/<time>-case<N>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    exp = config_from_args(args)
+    over = {}
+    if args.duration is not None:
+        over["trajectory"] = {"duration": args.duration}
+    if args.rate is not None:
+        over["control_rate_hz"] = args.rate
+    exp = config_from_args(args, over)
     (case,) = parse_cases(args.case)
-    if not args.lockstep:
-        raise ConfigError("--lockstep: the real-time loop is not implemented yet; run with --lockstep")
-    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-case{case}"
+    run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(case)
     bus_cfg = bus_config_from_args(args)
+    kw = resolve(bus_cfg)
     bus = open_bus(bus_cfg)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    print(f"control: case {case}, lockstep on {describe(resolve(bus_cfg))}, recording to {run_dir}", flush=True)
+    mode = "lockstep" if args.lockstep else f"real time at {exp.control_rate_hz:g} Hz"
+    print(f"control: case {case}, {mode} on {describe(kw)}, recording to {run_dir}", flush=True)
     try:
-        return run_control(exp, ControlRunConfig(case=case, run_dir=run_dir), RigLink(bus),
-                           out=lambda s: print(s, flush=True))
+        return run_control(exp, ControlRunConfig(case=case, lockstep=args.lockstep, fault_reset=args.fault_reset),
+                           bus, run_dir, out=lambda s: print(s, flush=True), progress=not args.no_progress,
+                           channel=str(kw.get("channel", "can0")).replace(" ", "_"))
     finally:
         bus.shutdown()

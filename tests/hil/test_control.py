@@ -1,56 +1,253 @@
-"""End to end over the bus: `hil control --lockstep` against `hil rig --lockstep`."""
+"""End to end over the bus: `hil control` against `hil rig`, in lockstep and in real time,
+and every safety stop triggered for real. The recording is checked from the run folder."""
 import json
+import signal
+import time
 
+import can
 import numpy as np
 import pytest
 
+from drivers.protocol import DriveFlags, ProtocolConfig
 from hil.config import load_config
 from hil.report import read_csv
 from hil.simulate import run_offline
+from tests.conftest import progress_time
+
+PROTO = ProtocolConfig()
+# The virtual rig on this shared, noisy 2-core machine stalls for a few ms now and then; the
+# full real-time runs use 20 periods (the drive's own watchdog) so they test control, not the host.
+TOLERANT = "[safety]\nsensor_timeout_periods = 20.0\n"
 
 
-def lockstep_case(start_process, bus_args, tmp_path, case, tag):
-    rig = start_process("rig", *bus_args[0], "--lockstep")
-    ctl = start_process("control", *bus_args[0], "--lockstep", "--case", str(case), "--run-dir", str(tmp_path / tag))
-    ctl.p.wait(timeout=1200)
-    out = ctl.stop()
+def realtime_only(bus_args):
+    if bus_args[0][1] == "socketcan":
+        pytest.skip("timing is not meaningful under emulation")
+
+
+def write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+def load_run(run_dir):
+    res = json.loads((run_dir / "result.json").read_text())
+    data = read_csv(run_dir / "timeseries.csv")
+    return res, data
+
+
+def check_recording_complete(run_dir, res, data):
+    """Everything up to the stop is in the folder: one row per cycle, every frame in bus.log."""
+    assert len(data["time"]) == res["cycles"]
+    assert not np.isnan(data["current_cmd"]).any()
+    timing = read_csv(run_dir / "timing.csv")
+    assert len(timing["cycle"]) == res["cycles"]
+    assert res["bus_log"]["complete"] and res["bus_log"]["dropped"] == 0
+    frames = list(can.LogReader(str(run_dir / "bus.log")))
+    assert len(frames) == res["bus_log"]["frames_written"] > 0
+    return frames
+
+
+def disable_commands_at_end(frames):
+    """The last two DRIVE_CMDs the controller sent: QUICK_STOP then disabled, both at zero current."""
+    cmds = [m for m in frames if m.arbitration_id == PROTO.drive_cmd_id and not m.is_rx]
+    last = cmds[-2:]
+    assert [m.data[2] for m in last] == [int(DriveFlags.QUICK_STOP), 0]
+    assert all(int.from_bytes(m.data[0:2], "little", signed=True) == 0 for m in last)
+    return last[0].timestamp
+
+
+def run_pair(start_process, bus_args, tmp_path, tag, case=5, lockstep=True, config=None, rig_extra=(),
+             ctl_extra=(), timeout=1200):
+    mode = ("--lockstep",) if lockstep else ()
+    cfg = ("--config", config) if config else ()
+    rig = start_process("rig", *bus_args[0], *mode, *cfg, *rig_extra)
+    ctl = start_process("control", *bus_args[0], *mode, *cfg, "--case", str(case), "--run-dir",
+                        str(tmp_path / tag), *ctl_extra)
+    ctl.p.wait(timeout=timeout)
+    ctl.stop()
     rig.stop()
-    assert ctl.p.returncode == 0, out
-    return json.loads((tmp_path / tag / "result.json").read_text()), read_csv(tmp_path / tag / "timeseries.csv")
+    return ctl, rig
 
+
+# --- lockstep ------------------------------------------------------------------
 
 def test_lockstep_case5_reproduces_the_offline_simulator_exactly_and_repeatably(start_process, bus_args, tmp_path):
-    res_a, data_a = lockstep_case(start_process, bus_args, tmp_path, 5, "a")
+    ctl, _ = run_pair(start_process, bus_args, tmp_path, "a")
+    assert ctl.p.returncode == 0, ctl.output
+    res_a, data_a = load_run(tmp_path / "a")
     off = run_offline(load_config(), 5)
     # Same plant, sensors, quantisation and ordering: the bus adds nothing but transport.
-    # (CSV round trip keeps 17 significant digits, so equality is exact.)
+    # (CSV keeps 17 significant digits, so equality is exact.)
     for col in ("trolley_position", "sway_angle", "current_cmd"):
         assert np.array_equal(data_a[col], off.data[col]), col
     for k, v in off.metrics.as_dict().items():
         assert res_a["metrics"][k] == pytest.approx(v, rel=1e-12, nan_ok=True)
-    res_b, data_b = lockstep_case(start_process, bus_args, tmp_path, 5, "b")
+    frames = check_recording_complete(tmp_path / "a", res_a, data_a)
+    disable_commands_at_end(frames)
+    ctl_b, _ = run_pair(start_process, bus_args, tmp_path, "b")
+    res_b, _ = load_run(tmp_path / "b")
     assert res_b["metrics"] == res_a["metrics"]
     assert res_a["frames_lost"] == 0 and sum(res_a["frames_rejected"].values()) == 0
 
 
-def test_controller_stops_and_keeps_the_recording_when_the_rig_dies(start_process, bus_args, tmp_path):
-    import time
-    long_run = tmp_path / "long.toml"
-    long_run.write_text("[trajectory]\nduration = 600.0\n")   # long enough to be killed mid-run
+def test_lockstep_stops_and_keeps_the_recording_when_the_rig_dies(start_process, bus_args, tmp_path):
+    cfg = write(tmp_path, "long.toml", "[trajectory]\nduration = 600.0\n[safety]\nlockstep_timeout_s = 3.0\n")
     rig = start_process("rig", *bus_args[0], "--lockstep")
     ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(tmp_path / "k"),
-                        "--config", str(long_run))
-    # let it run a while, then kill the rig
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (tmp_path / "k").exists():
-        time.sleep(0.1)
-    time.sleep(3.0)
+                        "--config", cfg)
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 0.5, timeout=300)
     rig.p.kill()
     ctl.p.wait(timeout=120)
-    out = ctl.stop()
-    assert ctl.p.returncode == 3, out
-    res = json.loads((tmp_path / "k" / "result.json").read_text())
+    ctl.stop()
+    assert ctl.p.returncode == 3, ctl.output
+    res, data = load_run(tmp_path / "k")
     assert "encoder silent" in res["result"]
-    data = read_csv(tmp_path / "k" / "timeseries.csv")
-    assert len(data["time"]) == res["cycles"] > 10
-    assert not np.isnan(data["current_cmd"]).any()
+    assert res["cycles"] >= 500
+    disable_commands_at_end(check_recording_complete(tmp_path / "k", res, data))
+
+
+def test_lockstep_injected_fault_stops_the_run(start_process, bus_args, tmp_path):
+    ctl, rig = run_pair(start_process, bus_args, tmp_path, "f", rig_extra=("--inject-fault-at", "2.0"))
+    assert ctl.p.returncode == 3, ctl.output
+    res, data = load_run(tmp_path / "f")
+    assert "rig reports FAULT (INJECTED)" in res["result"]
+    # stops at the first cycle that sees the fault: the one right after t = 2 s
+    assert data["time"][-1] == pytest.approx(2.0, abs=0.0025)
+    check_recording_complete(tmp_path / "f", res, data)
+
+
+def test_lockstep_soft_limit_stops_before_the_trolley_passes_it(start_process, bus_args, tmp_path):
+    cfg = write(tmp_path, "soft.toml", "[safety]\nposition_max = 0.8\n")
+    ctl, rig = run_pair(start_process, bus_args, tmp_path, "s", config=cfg)
+    assert ctl.p.returncode == 3, ctl.output
+    res, data = load_run(tmp_path / "s")
+    assert "outside the soft limits" in res["result"]
+    # one 1 ms cycle at < 0.5 m/s moves the trolley well under a millimetre past the limit
+    assert data["trolley_position"].max() <= 0.8 and 0.79 < data["trolley_position"][-1]
+    assert rig.summary()["last_command_flags"] == 0
+    check_recording_complete(tmp_path / "s", res, data)
+
+
+# --- real time -----------------------------------------------------------------
+
+def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_process, bus_args, tmp_path):
+    realtime_only(bus_args)
+    cfg = write(tmp_path, "rt.toml", TOLERANT)
+    ctl, rig = run_pair(start_process, bus_args, tmp_path, "rt", lockstep=False, config=cfg, timeout=120)
+    assert ctl.p.returncode == 0, ctl.output
+    res, data = load_run(tmp_path / "rt")
+    assert res["cycles"] == 15001
+    off = run_offline(load_config(), 5).metrics
+    m = res["metrics"]
+    # Real time differs from lockstep only by sampling phase and up to ~1 ms of transport delay
+    # (the rig samples and steps on its own clock): tolerances are a few times what that
+    # changes in the paper's figures (docs/performance.md gives the measured differences).
+    assert m["max_overshoot"] == pytest.approx(off.max_overshoot, abs=0.005)
+    assert m["steady_state_error"] == pytest.approx(off.steady_state_error, abs=0.002)
+    assert m["sway_peak_to_peak"] == pytest.approx(off.sway_peak_to_peak, abs=0.05)
+    t = res["timing"]
+    for key in ("median", "p99", "p99.9", "max"):
+        assert t["wake_jitter_us"][key] is not None and t["wake_jitter_us"][key] >= 0
+    assert t["latency_us"]["measured"] > 10000
+    timing = read_csv(tmp_path / "rt" / "timing.csv")
+    assert np.count_nonzero(~np.isnan(timing["wake_jitter_us"])) == 15001
+    disable_commands_at_end(check_recording_complete(tmp_path / "rt", res, data))
+    assert rig.summary()["last_command_flags"] == 0
+
+
+def stop_delay(frames) -> float:
+    """Seconds from the last ENCODER frame received to the QUICK_STOP sent."""
+    t_quick = disable_commands_at_end(frames)
+    rx = [m.timestamp for m in frames if m.is_rx and m.arbitration_id == PROTO.encoder_id and m.timestamp < t_quick]
+    return t_quick - rx[-1]
+
+
+@pytest.mark.parametrize("how", ["kill", "sigstop"])
+def test_realtime_silent_rig_stops_within_the_sensor_timeout(start_process, bus_args, tmp_path, how):
+    realtime_only(bus_args)
+    cfg = write(tmp_path, "rt.toml", TOLERANT)
+    rig = start_process("rig", *bus_args[0])
+    ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / how), "--config", cfg)
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 1.0, timeout=60)
+    if how == "kill":
+        rig.p.kill()
+    else:
+        rig.p.send_signal(signal.SIGSTOP)
+    ctl.p.wait(timeout=30)
+    ctl.stop()
+    if how == "sigstop":
+        rig.p.send_signal(signal.SIGCONT)
+        time.sleep(0.5)
+        rig.stop()
+        # woken up, the rig reads the QUICK_STOP and the disable that were waiting for it
+        assert rig.summary()["last_command_flags"] == 0
+    assert ctl.p.returncode == 3, ctl.output
+    res, data = load_run(tmp_path / how)
+    assert res["result"].startswith(("encoder silent", "PSD camera silent")), res["result"]
+    frames = check_recording_complete(tmp_path / how, res, data)
+    # 20 periods = 20 ms, plus one period to notice, plus a margin for a shared machine
+    assert stop_delay(frames) < 0.020 + 0.001 + 0.05
+
+
+def test_realtime_injected_fault_and_sway_limit_stop_the_run(start_process, bus_args, tmp_path):
+    realtime_only(bus_args)
+    cfg = write(tmp_path, "rt.toml", TOLERANT)
+    ctl, _ = run_pair(start_process, bus_args, tmp_path, "fault", lockstep=False, config=cfg,
+                      rig_extra=("--inject-fault-at", "1.5"), timeout=60)
+    assert ctl.p.returncode == 3, ctl.output
+    res, data = load_run(tmp_path / "fault")
+    assert "rig reports FAULT (INJECTED)" in res["result"]
+    assert 1.4 < data["time"][-1] < 1.6
+    check_recording_complete(tmp_path / "fault", res, data)
+
+    cfg = write(tmp_path, "sway.toml", TOLERANT + "sway_limit_deg = 1.0\n")
+    ctl, _ = run_pair(start_process, bus_args, tmp_path, "sway", lockstep=False, config=cfg, timeout=60)
+    assert ctl.p.returncode == 3, ctl.output
+    res, data = load_run(tmp_path / "sway")
+    assert "beyond the limit" in res["result"]
+    assert np.degrees(np.abs(data["sway_angle"][:-1])).max() <= 1.0
+    check_recording_complete(tmp_path / "sway", res, data)
+
+
+def test_realtime_junk_frames_are_rejected_counted_and_the_run_completes(start_process, bus_args, tmp_path,
+                                                                            test_bus):
+    realtime_only(bus_args)
+    cfg = write(tmp_path, "rt.toml", TOLERANT + "[trajectory]\nduration = 6.0\n")
+    rig = start_process("rig", *bus_args[0], "--config", cfg)
+    ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "j"), "--config", cfg)
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 0.5, timeout=60)
+    sent = {"bad_crc": 0, "wrong_length": 0}
+    while ctl.p.poll() is None and sent["bad_crc"] < 400:
+        test_bus.send(can.Message(arbitration_id=PROTO.encoder_id, data=bytes(8), is_extended_id=False))
+        sent["bad_crc"] += 1          # all-zero payload: CRC 0x00 does not match
+        test_bus.send(can.Message(arbitration_id=PROTO.psd_angle_id, data=bytes(3), is_extended_id=False))
+        sent["wrong_length"] += 1
+        test_bus.send(can.Message(arbitration_id=0x7AB, data=b"junk", is_extended_id=False))
+        time.sleep(0.005)
+    ctl.p.wait(timeout=60)
+    ctl.stop()
+    rig.stop()
+    assert ctl.p.returncode == 0, ctl.output
+    res, data = load_run(tmp_path / "j")
+    assert res["frames_rejected"]["bad_crc"] == sent["bad_crc"]
+    assert res["frames_rejected"]["wrong_length"] == sent["wrong_length"]
+    check_recording_complete(tmp_path / "j", res, data)
+
+
+def test_sigterm_disables_the_drive_and_keeps_the_recording(start_process, bus_args, tmp_path):
+    realtime_only(bus_args)
+    cfg = write(tmp_path, "rt.toml", TOLERANT)
+    rig = start_process("rig", *bus_args[0])
+    ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "t"), "--config", cfg)
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 1.0, timeout=60)
+    ctl.p.send_signal(signal.SIGTERM)
+    ctl.p.wait(timeout=30)
+    ctl.stop()
+    rig.stop()
+    assert ctl.p.returncode == 128 + signal.SIGTERM, ctl.output
+    res, data = load_run(tmp_path / "t")
+    assert res["result"] == "stopped by SIGTERM"
+    disable_commands_at_end(check_recording_complete(tmp_path / "t", res, data))
+    assert rig.summary()["last_command_flags"] == 0 and rig.summary()["state_at_exit"] == "DISABLED"

@@ -1,0 +1,32 @@
+"""`hil demo [--case N|all]`: the main job: virtual rig + real-time controller on the default bus."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from drivers.bus import add_bus_options, bus_config_from_args, resolve
+from hil.commands.common import add_config_options, config_from_args, parse_cases
+from hil.demo import Demo
+
+# The virtual rig is a Python process on a desktop OS: a few-ms stall now and then is normal there
+# and is not the rig failing. The demo allows 20 control periods (the drive's own watchdog, 20 ms);
+# `hil control` keeps the strict default of 5 for real rigs. A --config file decides over both.
+DEMO_SENSOR_TIMEOUT_PERIODS = 20.0
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("demo", help="the main job: virtual rig + real-time controller, Table II and timing")
+    add_bus_options(p)
+    add_config_options(p)
+    p.add_argument("--case", default="5", help="1-5 or all (default 5)")
+    p.add_argument("--out", default="runs", help="where the demo's run folder goes (default runs/)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    over = {} if args.config else {"safety": {"sensor_timeout_periods": DEMO_SENSOR_TIMEOUT_PERIODS}}
+    exp = config_from_args(args, over)
+    cases = parse_cases(args.case)
+    kw = resolve(bus_config_from_args(args))
+    root = Path(args.out) / f"{time.strftime('%Y%m%d-%H%M%S')}-demo"
+    return Demo(exp, kw, root, out=lambda s: print(s, flush=True)).run(cases)

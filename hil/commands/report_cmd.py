@@ -1,0 +1,41 @@
+"""`hil report RUN_DIR`: the metrics and timing of a recorded run, and its plots written again."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from controller.errors import ConfigError
+from hil.config import load_config
+from hil.report import frames_text, read_csv, table_ii, timing_text, write_plots
+from hil.simulate import metrics_of
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("report", help="metrics, timing and plots of a recorded run folder")
+    p.add_argument("run_dir", nargs="+", help="run folder(s) written by `hil control` or `hil demo`")
+    p.set_defaults(func=run)
+
+
+def report(run_dir: Path) -> str:
+    for name in ("result.json", "timeseries.csv", "config.toml"):
+        if not (run_dir / name).is_file():
+            raise ConfigError(f"{run_dir}: not a run folder (no {name})")
+    result = json.loads((run_dir / "result.json").read_text())
+    exp = load_config(run_dir / "config.toml")
+    data = read_csv(run_dir / "timeseries.csv")
+    lines = [f"{run_dir}: case {result['case']}, {result['result']}, {len(data['time'])} cycles"]
+    if result["complete"]:
+        lines.append(table_ii({result["case"]: metrics_of(exp, data)}))   # recomputed from the recording
+    else:
+        lines.append("  (stopped before the end: no Table II metrics)")
+    lines.append(timing_text(result["timing"]))
+    lines.append(frames_text(result))
+    png = write_plots(run_dir / "plots.png", {result["case"]: data}) if len(data["time"]) else None
+    lines.append(f"plots: {png}" if png else "plots: skipped (no data, or no matplotlib)")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    for d in args.run_dir:
+        print(report(Path(d)))
+    return 0

@@ -1,0 +1,118 @@
+"""One run of the controller process, wired together: real-time set-up, the bus recording,
+signals, the progress display, and the run folder written at the end (complete up to any stop).
+
+Run folder: bus.log (candump, every frame sent and received), timeseries.csv (COLUMNS),
+timing.csv (per-cycle wake-up jitter, compute time, DRIVE_CMD->ENCODER latency), config.toml,
+result.json (result, timing figures, frame statistics, events, Table II metrics).
+"""
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from drivers.devices import RigLink
+from hil.config import ExperimentConfig, to_toml
+from hil.control import ControlProcess, ControlRunConfig
+from hil.realtime import apply_realtime, background_thread, restore_realtime
+from hil.recording import BusLog, TappedBus
+from hil.report import write_csv
+from hil.simulate import metrics_of
+
+EXIT_OK, EXIT_STOPPED = 0, 3
+
+
+def default_run_dir(case: int, root: Path = Path("runs")) -> Path:
+    return root / f"{time.strftime('%Y%m%d-%H%M%S')}-case{case}"
+
+
+class Progress(threading.Thread):
+    """Prints one `progress ...` line every `period` s from the latest cycle (off the cycle)."""
+
+    def __init__(self, proc: ControlProcess, out, period: float = 0.25):
+        super().__init__(name="progress", daemon=True)
+        self.proc, self.out, self.period = proc, out, period
+        self.done = threading.Event()
+
+    def line(self) -> str | None:
+        p = self.proc
+        k = p.k
+        if k < 0:
+            return None
+        r = p.rows[k]
+        jit = p.window_max_jitter_us
+        p.window_max_jitter_us = 0.0
+        return (f"progress t={r[0]:6.2f} s  x={r[1]:.4f} m  sway={r[5] * 57.29577951308232:+6.3f} deg  "
+                f"i={r[10]:+7.3f} A  jitter(max)={jit:6.1f} us  overruns={p.overruns}")
+
+    def run(self) -> None:
+        background_thread()
+        while not self.done.wait(self.period):
+            text = self.line()
+            if text:
+                self.out(text)
+
+
+def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, run_dir: Path,
+                out=print, progress: bool = True, observer=None, channel: str = "can0") -> int:
+    """Run one experiment on `bus`; always writes `run_dir`; returns the process exit code."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.toml").write_text(to_toml(exp))
+    log = BusLog(run_dir / "bus.log", channel=channel)
+    link = RigLink(TappedBus(bus, log))
+    proc = ControlProcess(exp, run, link, observer=observer)
+
+    def on_signal(signum, frame):
+        proc.stop_signal = signal.Signals(signum).name
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    rt = None
+    if not run.lockstep:
+        rt = apply_realtime(exp.realtime)
+        for line in rt.report:
+            out(f"realtime: {line}")
+        for w in rt.warnings:
+            print(f"warning: {w}", file=sys.stderr, flush=True)
+    shower = Progress(proc, out) if progress else None
+    if shower:
+        shower.start()
+    t0 = time.monotonic()
+    try:
+        reason = proc.run()
+    finally:
+        wall = time.monotonic() - t0
+        if rt is not None:
+            restore_realtime(rt)
+        if shower:
+            shower.done.set()
+        for s, h in old.items():
+            signal.signal(s, h)
+    complete = reason == "completed"
+    data = proc.data()
+    write_csv(run_dir / "timeseries.csv", data)
+    write_csv(run_dir / "timing.csv", proc.timing_data())
+    recording = log.close()
+    st = link.codec.stats
+    timing = proc.timing_summary()
+    timing["wall_s"] = round(wall, 3)
+    result = {
+        "case": run.case, "result": reason, "complete": complete, "cycles": proc.cycles,
+        "expected_cycles": exp.n_steps + 1, "timing": timing,
+        "frames_accepted": st.accepted, "frames_rejected": dict(st.rejected), "frames_lost": st.lost,
+        "frames_ignored": st.ignored, "send_errors": link.send_errors, "saturated_cycles": proc.saturated,
+        "bus_log": recording, "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
+        "events": proc.events,
+    }
+    if complete:
+        result["metrics"] = metrics_of(exp, data).as_dict()
+    (run_dir / "result.json").write_text(json.dumps(result, indent=2))
+    out("control result " + json.dumps({k: result[k] for k in result if k not in ("events", "realtime")}))
+    if proc.stop_signal:
+        return 128 + int(signal.Signals[proc.stop_signal])   # the shell's convention: 130 SIGINT, 143 SIGTERM
+    return EXIT_OK if complete else EXIT_STOPPED

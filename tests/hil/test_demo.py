@@ -1,0 +1,73 @@
+"""`hil demo` and `hil report` end to end: two real processes on the host bus, cleaned up always."""
+import json
+import os
+import re
+import signal
+
+import pytest
+
+from tests.conftest import progress_time
+
+SHORT = "[safety]\nsensor_timeout_periods = 20.0\n[trajectory]\nduration = 6.0\n"
+
+
+def pids(output: str) -> list[int]:
+    return [int(x) for pair in re.findall(r"rig pid (\d+), control pid (\d+)", output) for x in pair]
+
+
+def gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def demo_dir(out_root):
+    (d,) = [p for p in out_root.iterdir() if p.name.endswith("-demo")]
+    return d
+
+
+def test_demo_runs_a_case_prints_results_and_report_reproduces_them(start_process, bus_args, tmp_path):
+    if bus_args[0][1] == "socketcan":
+        pytest.skip("timing is not meaningful under emulation")
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(SHORT)
+    demo = start_process("demo", *bus_args[0], "--config", str(cfg), "--out", str(tmp_path / "runs"))
+    demo.p.wait(timeout=120)
+    out = demo.stop()
+    assert demo.p.returncode == 0, out
+    assert "Table II over the bus" in out and "wake-up jitter [us]" in out
+    assert all(gone(p) for p in pids(out))
+    case_dir = demo_dir(tmp_path / "runs") / "case5"
+    res = json.loads((case_dir / "result.json").read_text())
+    assert res["complete"] and res["cycles"] == 6001
+    rep = start_process("report", str(case_dir))
+    rep.p.wait(timeout=60)
+    text = rep.stop()
+    assert rep.p.returncode == 0, text
+    # the report recomputes the metrics from timeseries.csv: same overshoot as the run printed
+    assert f"{res['metrics']['max_overshoot']:.4f}" in text
+    assert (case_dir / "plots.png").is_file() or "skipped" in text
+
+
+def test_demo_ctrl_c_stops_both_processes_and_keeps_the_recording(start_process, bus_args, tmp_path):
+    if bus_args[0][1] == "socketcan":
+        pytest.skip("timing is not meaningful under emulation")
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(SHORT)
+    demo = start_process("demo", *bus_args[0], "--config", str(cfg), "--out", str(tmp_path / "runs"))
+    demo.wait_line(lambda s: (progress_time("progress " + s.strip()) or 0) >= 1.0, timeout=60)
+    demo.p.send_signal(signal.SIGINT)
+    demo.p.wait(timeout=60)
+    out = demo.stop()
+    assert demo.p.returncode == 130, out
+    assert all(gone(p) for p in pids(out)) and len(pids(out)) == 2
+    res = json.loads((demo_dir(tmp_path / "runs") / "case5" / "result.json").read_text())
+    assert res["result"] == "stopped by SIGINT" and res["bus_log"]["complete"]
+
+
+def test_report_names_a_folder_that_is_not_a_run(start_process, tmp_path):
+    rep = start_process("report", str(tmp_path))
+    rep.p.wait(timeout=60)
+    assert rep.p.returncode == 2 and "not a run folder (no result.json)" in rep.stop()
