@@ -57,6 +57,51 @@ class RealtimeConfig:
         require(0 <= self.gil_switch_us <= 5000, "realtime.gil_switch_us", self.gil_switch_us, "must be in [0, 5000] us")
 
 
+_ENDPOINT_SCHEMES = ("tcp/", "udp/", "tls/", "quic/", "ws/", "unixsock-stream/")
+
+
+def endpoints(text: str) -> list[str]:
+    """Zenoh endpoints from a comma-separated setting ("" -> none)."""
+    return [e.strip() for e in text.split(",") if e.strip()]
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    """Live telemetry over Eclipse Zenoh (docs/telemetry.md). Safe default: peer mode, no multicast
+    scouting, listening on loopback only. `config_file` (Zenoh's own JSON5) replaces mode/listen/connect."""
+    enabled: bool = True
+    key_prefix: str = "hil"
+    rig_name: str = "crane1"                     # keys are <key_prefix>/<rig_name>/...
+    mode: str = "peer"
+    listen: str = "tcp/127.0.0.1:7447"           # the controller process (comma-separated endpoints)
+    rig_listen: str = "tcp/127.0.0.1:7448"       # the rig process
+    connect: str = ""
+    config_file: str = ""
+    batch_ms: float = 10.0                       # control-loop rows are published in batches this long
+    timing_period_s: float = 1.0
+    rig_state_period_s: float = 0.1
+    queue_size: int = 100_000
+
+    def __post_init__(self) -> None:
+        require(self.mode in ("peer", "client", "router"), "telemetry.mode", self.mode, "must be peer, client or router")
+        for name in ("key_prefix", "rig_name"):
+            v = getattr(self, name)
+            parts = v.split("/") if name == "key_prefix" else [v.replace("/", "*")]   # rig_name: one chunk
+            require(all(p and not any(c in p for c in "*$?# ") for p in parts), f"telemetry.{name}", v,
+                    "must be plain key-expression chunks (no empty chunk, no * $ ? # or spaces)")
+        for name in ("listen", "rig_listen", "connect"):
+            for e in endpoints(getattr(self, name)):
+                require(e.startswith(_ENDPOINT_SCHEMES), f"telemetry.{name}", e,
+                        f"is not a Zenoh endpoint (expected one of {', '.join(_ENDPOINT_SCHEMES)}...)")
+        require(1.0 <= self.batch_ms <= 1000.0, "telemetry.batch_ms", self.batch_ms, "must be in [1, 1000] ms")
+        require(self.timing_period_s > 0 and self.rig_state_period_s > 0, "telemetry periods",
+                (self.timing_period_s, self.rig_state_period_s), "must be > 0 s")
+        require(self.queue_size >= 100, "telemetry.queue_size", self.queue_size, "must be >= 100")
+
+    def key(self, *parts: str) -> str:
+        return "/".join((self.key_prefix, self.rig_name, *parts))
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     scenario: str = "paper"
@@ -69,6 +114,7 @@ class ExperimentConfig:
     psd: PsdConfig = PsdConfig()
     safety: SafetyConfig = SafetyConfig()
     realtime: RealtimeConfig = RealtimeConfig()
+    telemetry: TelemetryConfig = TelemetryConfig()
 
     def __post_init__(self) -> None:
         require(100.0 <= self.control_rate_hz <= 10000.0, "control_rate_hz", self.control_rate_hz,

@@ -54,7 +54,8 @@ def _pct(a: np.ndarray, q: float) -> float | None:
 
 
 class ControlProcess:
-    """The controller on the bus. `observer` (optional) gets on_cycle(k, row), on_event(kind, text)."""
+    """The controller on the bus. `observer` (optional) gets on_cycle(k, row, saturated) and
+    on_event(kind, text); it must only queue work (hil/offcycle.py), never do it."""
 
     def __init__(self, exp: ExperimentConfig, run: ControlRunConfig, link: RigLink, observer=None):
         self.exp, self.run_cfg, self.link = exp, run, link
@@ -166,7 +167,7 @@ class ControlProcess:
         self.saturated += out.saturated
         self.k = k
         if self.observer is not None:
-            self.observer.on_cycle(k, row)
+            self.observer.on_cycle(k, row, out.saturated)
 
     # -- phases ------------------------------------------------------------------
     def _wait_sensors(self) -> None:
@@ -299,6 +300,17 @@ class ControlProcess:
     def timing_data(self) -> dict[str, np.ndarray]:
         t = self.timing[: self.cycles]
         return {c: t[:, j] for j, c in enumerate(TIMING_COLUMNS)}
+
+    def timing_window(self, k0: int, k1: int) -> dict:
+        """Timing figures of cycles k0..k1-1 (telemetry's once-a-second message)."""
+        t = self.timing[k0:k1]
+        st = self.link.codec.stats
+        return {"cycle": k1 - 1, "cycles": k1 - k0, "state": self.state,
+                "wake_jitter_us": {"median": _pct(t[:, 1], 50), "p99": _pct(t[:, 1], 99), "max": _pct(t[:, 1], 100)},
+                "compute_us": {"median": _pct(t[:, 2], 50), "max": _pct(t[:, 2], 100)},
+                "latency_us": {"median": _pct(t[:, 3], 50), "max": _pct(t[:, 3], 100)},
+                "overruns_total": self.overruns, "frames_rejected_total": st.rejected_total,
+                "frames_lost_total": st.lost}
 
     def timing_summary(self) -> dict:
         t = self.timing[: self.cycles]

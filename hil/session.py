@@ -17,12 +17,13 @@ from pathlib import Path
 import can
 
 from drivers.devices import RigLink
-from hil.config import ExperimentConfig, to_toml
+from hil.config import ExperimentConfig, to_dict, to_toml
 from hil.control import ControlProcess, ControlRunConfig
 from hil.realtime import apply_realtime, background_thread, restore_realtime
 from hil.recording import BusLog, TappedBus
 from hil.report import write_csv
 from hil.simulate import metrics_of
+from hil.telemetry import Telemetry
 
 EXIT_OK, EXIT_STOPPED = 0, 3
 
@@ -58,15 +59,47 @@ class Progress(threading.Thread):
                 self.out(text)
 
 
+class TelemetryObserver:
+    """Hands each cycle and event of the loop to the telemetry worker; timing once per period."""
+
+    def __init__(self, tel: Telemetry, proc_ref: list, every: int):
+        self.tel, self._proc, self.every = tel, proc_ref, max(1, every)
+        self._k0 = 0
+
+    def on_cycle(self, k: int, row: tuple, saturated: bool) -> None:
+        self.tel.cycle(k, row, saturated)
+        if (k + 1) % self.every == 0:
+            proc, k0 = self._proc[0], self._k0
+            self.tel.timing(lambda: proc.timing_window(k0, k + 1))
+            self._k0 = k + 1
+
+    def on_event(self, kind: str, text: str) -> None:
+        proc = self._proc[0] if self._proc else None
+        self.tel.event(kind, text, state=proc.state if proc else None, cycle=proc.k if proc else None)
+
+
 def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, run_dir: Path,
-                out=print, progress: bool = True, observer=None, channel: str = "can0") -> int:
+                out=print, progress: bool = True, channel: str = "can0") -> int:
     """Run one experiment on `bus`; always writes `run_dir`; returns the process exit code."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.toml").write_text(to_toml(exp))
     log = BusLog(run_dir / "bus.log", channel=channel)
     link = RigLink(TappedBus(bus, log))
+    proc_ref: list = []
+    tel = observer = None
+    if exp.telemetry.enabled:
+        def status() -> dict:
+            p = proc_ref[0]
+            return {"state": p.state, "case": run.case, "lockstep": run.lockstep, "cycle": p.k,
+                    "time": p.k * p.period if p.k >= 0 else None, "run_dir": str(run_dir), "config": to_dict(exp)}
+        tel = Telemetry(exp.telemetry, "control", exp.telemetry.listen, status, exp.telemetry.key("status"))
+        if tel.active:
+            out(f"telemetry: Zenoh {exp.telemetry.mode} on {exp.telemetry.listen or exp.telemetry.config_file}, "
+                f"keys {exp.telemetry.key('**')}; watch with: hil watch")
+        observer = TelemetryObserver(tel, proc_ref, round(exp.telemetry.timing_period_s * exp.control_rate_hz))
     proc = ControlProcess(exp, run, link, observer=observer)
+    proc_ref.append(proc)
 
     def on_signal(signum, frame):
         proc.stop_signal = signal.Signals(signum).name
@@ -98,6 +131,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
     write_csv(run_dir / "timeseries.csv", data)
     write_csv(run_dir / "timing.csv", proc.timing_data())
     recording = log.close()
+    telemetry = tel.close() if tel is not None else {"active": False, "error": "disabled (telemetry.enabled = false)"}
     st = link.codec.stats
     timing = proc.timing_summary()
     timing["wall_s"] = round(wall, 3)
@@ -106,7 +140,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         "expected_cycles": exp.n_steps + 1, "timing": timing,
         "frames_accepted": st.accepted, "frames_rejected": dict(st.rejected), "frames_lost": st.lost,
         "frames_ignored": st.ignored, "send_errors": link.send_errors, "saturated_cycles": proc.saturated,
-        "bus_log": recording, "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
+        "bus_log": recording, "telemetry": telemetry, "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
         "events": proc.events,
     }
     if complete:

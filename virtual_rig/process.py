@@ -54,6 +54,7 @@ class RigProcess:
         self.state_at_exit: str | None = None
         self.realtime_report: list[str] = []
         self._status_sent: tuple | None = None
+        self.telemetry = None               # hil.telemetry.Telemetry, set by serve()
 
     # -- frames out ----------------------------------------------------------
     def _send(self, enc) -> None:
@@ -76,6 +77,19 @@ class RigProcess:
         """RIG_STATUS at once on a state change (the periodic one may be up to 100 ms away)."""
         if (self.drive.state, self.drive.fault_code) != self._status_sent:
             self._send_status()
+            if self.telemetry is not None:
+                self.telemetry.event("drive_state", RigState(self.drive.state).name,
+                                     fault_code=FaultCode(self.drive.fault_code).name, t=self.plant.state.t)
+
+    def _publish_state(self) -> None:
+        """The rig's true state (ground truth next to the controller's estimates), off the cycle."""
+        if self.telemetry is not None:
+            st = self.plant.state
+            self.telemetry.rig_state({"t": st.t, "trolley_position": self.plant.trolley_position,
+                                      "sway_angle": st.theta, "crank_angle": st.q,
+                                      "drive_state": RigState(self.drive.state).name, "current": self.drive.current,
+                                      "fault_code": FaultCode(self.drive.fault_code).name,
+                                      "overruns": self.overruns, "plant_steps": self.steps})
 
     def _send_status(self) -> None:
         self._status_sent = (self.drive.state, self.drive.fault_code)
@@ -161,6 +175,7 @@ class RigProcess:
             self._send_encoder()
             if self.steps % steps_per_status == 0:
                 self._send_status()
+                self._publish_state()
 
     def _run_realtime(self, t_start: float) -> None:
         period = 1.0 / self.exp.encoder.rate_hz
@@ -189,6 +204,7 @@ class RigProcess:
             self._send_encoder()
             if now >= next_status:
                 self._send_status()
+                self._publish_state()
                 next_status += self.run_cfg.status_period_s
             k += 1
 
@@ -220,6 +236,16 @@ class RigProcess:
 def serve(exp: ExperimentConfig, run: RigRunConfig, bus: can.BusABC, out=print) -> dict:
     """Run until SIGINT/SIGTERM (or `duration`), then close the bus and print the summary as one JSON line."""
     rig = RigProcess(exp, run, bus)
+    if exp.telemetry.enabled:
+        from hil.config import to_dict
+        from hil.telemetry import Telemetry
+
+        def status() -> dict:
+            return {"state": RigState(rig.drive.state).name, "fault_code": FaultCode(rig.drive.fault_code).name,
+                    "mode": "lockstep" if run.lockstep else "realtime", "plant_steps": rig.steps,
+                    "t": rig.plant.state.t, "config": to_dict(exp)}
+        rig.telemetry = Telemetry(exp.telemetry, "rig", exp.telemetry.rig_listen, status,
+                                  exp.telemetry.key("rig", "status"))
 
     def stop(signum, frame):
         rig.stop_requested = True
@@ -228,8 +254,12 @@ def serve(exp: ExperimentConfig, run: RigRunConfig, bus: can.BusABC, out=print) 
     try:
         summary = rig.run()
     finally:
+        if rig.telemetry is not None:
+            tel_stats = rig.telemetry.close()
         for s, h in old.items():
             signal.signal(s, h)
         bus.shutdown()
+    if rig.telemetry is not None:
+        summary["telemetry"] = tel_stats
     out("rig summary " + json.dumps(summary))
     return summary

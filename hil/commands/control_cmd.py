@@ -4,7 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
-from hil.commands.common import add_config_options, config_from_args, parse_cases
+from hil.commands.common import add_config_options, add_telemetry_options, config_from_args, parse_cases
 from hil.control import ControlRunConfig
 from hil.session import default_run_dir, run_control
 
@@ -13,6 +13,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("control", help="run a control case against the rig over CAN")
     add_bus_options(p)
     add_config_options(p)
+    add_telemetry_options(p, "listen")
     p.add_argument("--case", default="5", help="control case 1-5 (default 5)")
     p.add_argument("--duration", type=float, metavar="S", help="experiment length [s] (default 15, the paper's)")
     p.add_argument("--rate", type=float, metavar="HZ", help="control rate [Hz] (default 1000)")

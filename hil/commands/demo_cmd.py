@@ -5,7 +5,7 @@ import time
 from pathlib import Path
 
 from drivers.bus import add_bus_options, bus_config_from_args, resolve
-from hil.commands.common import add_config_options, config_from_args, parse_cases
+from hil.commands.common import add_config_options, add_telemetry_options, config_from_args, parse_cases
 from hil.demo import Demo
 
 # The virtual rig is a Python process on a desktop OS: a few-ms stall now and then is normal there
@@ -18,6 +18,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("demo", help="the main job: virtual rig + real-time controller, Table II and timing")
     add_bus_options(p)
     add_config_options(p)
+    add_telemetry_options(p, "listen")
     p.add_argument("--case", default="5", help="1-5 or all (default 5)")
     p.add_argument("--out", default="runs", help="where the demo's run folder goes (default runs/)")
     p.set_defaults(func=run)

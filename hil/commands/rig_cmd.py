@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
-from hil.commands.common import add_config_options, config_from_args
+from hil.commands.common import add_config_options, add_telemetry_options, config_from_args
 from virtual_rig.drive import DriveConfig
 from virtual_rig.process import RigRunConfig, serve
 
@@ -13,6 +13,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("rig", help="emulate the rig (drive, encoder, PSD camera) on the CAN bus")
     add_bus_options(p)
     add_config_options(p)
+    add_telemetry_options(p, "rig_listen")
     p.add_argument("--lockstep", action="store_true", help="advance one control period per DRIVE_CMD")
     p.add_argument("--watchdog-ms", type=float, default=DriveConfig.watchdog_ms, help="drive watchdog (real-time)")
     p.add_argument("--inject-fault-at", type=float, metavar="S", help="latch an INJECTED fault S s after ENABLE")

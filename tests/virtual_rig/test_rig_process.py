@@ -46,7 +46,9 @@ def test_lockstep_moves_trolley_and_pendulum_and_is_repeatable(start_process, bu
 
 
 def test_watchdog_trips_and_latches_until_fault_reset(start_process, bus_args, test_bus):
-    rig = start_rig(start_process, bus_args, "--watchdog-ms", "20")
+    # Under emulation (the VM lane) this test's own 1 kHz sender is too slow for a 20 ms watchdog.
+    wd = 0.200 if bus_args[0][1] == "socketcan" else 0.020
+    rig = start_rig(start_process, bus_args, "--watchdog-ms", str(wd * 1000))
     link = RigLink(test_bus)
     first_contact(link)
     # keep it enabled for a while at 1 kHz-ish, then go silent
@@ -62,7 +64,7 @@ def test_watchdog_trips_and_latches_until_fault_reset(start_process, bus_args, t
     tripped_seen = link.encoder.t_last
     assert link.encoder.last.status & EncoderStatus.WATCHDOG_TRIPPED
     # the ENCODER frame that first shows the fault came within watchdog + 5 ms (+ one frame period)
-    assert tripped_seen - t_last < 0.020 + 0.005 + 0.002 + 0.010   # generous: includes bus latency
+    assert tripped_seen - t_last < wd + 0.005 + 0.002 + 0.010   # generous: includes bus latency
     # enabling again without FAULT_RESET does nothing
     for j in range(20):
         link.drive.command(0.5, ENABLE, k + j)

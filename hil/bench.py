@@ -1,0 +1,189 @@
+"""`hil bench`: the loop's timing against the machine's own floor, measured side by side in one run.
+
+- jitter: the controller against the real-time rig, vs the same sleep-then-spin loop doing no work
+  (stdlib only, same real-time set-up), vs `cyclictest` (Debian rt-tests) where installed;
+- latency: DRIVE_CMD -> echoing ENCODER (lockstep: the rig answers at once) vs a bare python-can
+  ping-pong between two processes on the same bus;
+- controller step cost per case; lockstep speed (x real time for the 15 s experiment).
+Everything runs in subprocesses on the given bus; results are printed and written as JSON.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller.base import Measurement
+from controller.cases import CASES, make_controller
+from controller.trajectory import Trajectory
+from hil.config import ExperimentConfig, RealtimeConfig
+from virtual_rig.plant import CranePlant
+from virtual_rig.sensors import PsdCamera, encoder_counts
+
+
+def _q(a, qs=(50, 99, 99.9, 100)) -> dict:
+    a = np.asarray(a, dtype=float)
+    return {("max" if q == 100 else "median" if q == 50 else f"p{q:g}"): round(float(np.percentile(a, q)), 2)
+            for q in qs}
+
+
+# --- in-process measurements ---------------------------------------------------
+
+def step_cost(exp: ExperimentConfig) -> dict:
+    """Controller step cost [us] per case, on the measurements of a closed-loop run."""
+    out = {}
+    for case in sorted(CASES):
+        plant, camera = CranePlant(exp.rig, exp.disturbances), PsdCamera(exp.psd)
+        traj, ctrl = Trajectory(exp.trajectory, exp.controller.nominal), make_controller(case, exp.controller)
+        dt, st, cost = exp.dt, plant.state, []
+        for k in range(exp.n_steps + 1):
+            camera.update(k * dt, st.theta)
+            m = Measurement(encoder_counts(exp.encoder, st.q), camera.latest.angle_urad * 1e-6)
+            ref = traj.sample(k * dt)
+            t0 = time.perf_counter_ns()
+            o = ctrl.step(m, ref, dt)
+            cost.append((time.perf_counter_ns() - t0) / 1000)
+            plant.step(o.current_cmd, dt)
+        out[case] = _q(cost, (50, 99))
+    return out
+
+
+def baseline_loop(rate_hz: float, seconds: float, rt: RealtimeConfig) -> dict:
+    """The same wait as the controller (sleep then spin, absolute deadlines), doing nothing else."""
+    from hil.realtime import apply_realtime, restore_realtime, wait_until
+    setup = apply_realtime(rt)
+    period, spin = 1.0 / rate_hz, rt.spin_us * 1e-6
+    n = int(seconds * rate_hz)
+    jit = np.empty(n)
+    clock = time.monotonic
+    base = clock() + period
+    overruns = 0
+    for k in range(n):
+        d = base + k * period
+        now = wait_until(d, spin, clock)
+        jit[k] = (now - d) * 1e6
+        if clock() > d + period:
+            overruns += 1
+    restore_realtime(setup)
+    return {"wake_jitter_us": _q(jit), "overruns": overruns, "cycles": n, "realtime": setup.report}
+
+
+def echo_server(bus_kw: dict, seconds: float) -> None:
+    """Ping-pong peer: answers every frame with id 0x7E0 by one with id 0x7E1, same data."""
+    import can
+    bus = can.Bus(**bus_kw)
+    end = time.monotonic() + seconds
+    print("ready", flush=True)
+    while time.monotonic() < end:
+        m = bus.recv(0.1)
+        if m is not None and m.arbitration_id == 0x7E0:
+            bus.send(can.Message(arbitration_id=0x7E1, data=m.data, is_extended_id=False))
+    bus.shutdown()
+
+
+def ping_pong(bus_kw: dict, n: int = 5000) -> dict:
+    import can
+    peer = subprocess.Popen([sys.executable, "-c", f"from hil.bench import echo_server; echo_server({bus_kw!r}, 120)"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert peer.stdout.readline().strip() == "ready"
+        bus = can.Bus(**bus_kw)
+        time.sleep(0.3)
+        rtt = []
+        for i in range(n + 100):
+            data = i.to_bytes(8, "little")
+            t0 = time.perf_counter()
+            bus.send(can.Message(arbitration_id=0x7E0, data=data, is_extended_id=False))
+            while True:
+                m = bus.recv(1.0)
+                if m is None:
+                    raise RuntimeError("ping-pong peer does not answer")
+                if m.arbitration_id == 0x7E1 and bytes(m.data) == data:
+                    break
+            if i >= 100:                      # warm-up excluded
+                rtt.append((time.perf_counter() - t0) * 1e6)
+        bus.shutdown()
+        return {"rtt_us": _q(rtt), "round_trips": n}
+    finally:
+        peer.kill()
+        peer.wait()
+
+
+# --- runs over the bus -------------------------------------------------------
+
+def _pair(bus_argv: list[str], cfg_text: str, lockstep: bool, workdir: Path, tag: str, timeout: float) -> dict:
+    cfg = workdir / f"{tag}.toml"
+    cfg.write_text(cfg_text)
+    mode = ["--lockstep"] if lockstep else []
+    hil = [sys.executable, "-m", "hil.cli"]
+    rig = subprocess.Popen([*hil, "rig", *bus_argv, *mode, "--config", str(cfg)], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    try:
+        run_dir = workdir / tag
+        subprocess.run([*hil, "control", *bus_argv, *mode, "--config", str(cfg), "--case", "5", "--run-dir",
+                        str(run_dir), "--no-progress"], stdout=subprocess.DEVNULL, timeout=timeout)
+        return json.loads((run_dir / "result.json").read_text())
+    finally:
+        rig.terminate()
+        rig.wait()
+
+
+def cyclictest(rate_hz: float, seconds: float, priority: int) -> dict | None:
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        return None
+    interval = int(round(1e6 / rate_hz))
+    p = subprocess.run([exe, "-m", "-q", "-t1", f"-p{priority}", f"-i{interval}", f"-D{int(seconds)}", "-h20000"],
+                       capture_output=True, text=True)
+    hist = {}
+    for line in p.stdout.splitlines():
+        parts = line.split()
+        if len(parts) == 2 and parts[0].isdigit() and parts[1].isdigit():
+            hist[int(parts[0])] = int(parts[1])
+    if not hist:
+        return {"error": (p.stderr or p.stdout)[-300:]}
+    lat = np.repeat(np.array(list(hist), dtype=float), list(hist.values()))
+    return {"wake_jitter_us": _q(lat), "cycles": int(lat.size)}
+
+
+def run_bench(bus_argv: list[str], bus_kw: dict, seconds: float, rates: list[float], out=print) -> dict:
+    exp = ExperimentConfig()
+    res: dict = {"machine": {"cpus": len(__import__("os").sched_getaffinity(0)), "python": sys.version.split()[0]}}
+    out("controller step cost per case ...")
+    res["step_cost_us"] = step_cost(exp)
+    work = Path(tempfile.mkdtemp(prefix="hil-bench-"))
+    out("lockstep 15 s experiment over the bus ...")
+    lk = [_pair(bus_argv, "", True, work, f"lockstep{i}", 900) for i in range(3)]
+    walls = [r["timing"]["wall_s"] for r in lk]
+    res["lockstep"] = {"x_real_time_median": round(15.0 / statistics.median(walls), 2), "wall_s": walls,
+                       "echo_latency_us": lk[0]["timing"]["latency_us"]}
+    out("ping-pong baseline ...")
+    res["ping_pong"] = ping_pong(bus_kw)
+    res["latency_overhead_ratio"] = round(res["lockstep"]["echo_latency_us"]["median"]
+                                          / res["ping_pong"]["rtt_us"]["median"], 2)
+    res["jitter"] = {}
+    for rate in rates:
+        out(f"{rate:g} Hz: stdlib baseline loop, cyclictest, controller against the real-time rig, {seconds:g} s each ...")
+        base = baseline_loop(rate, seconds, exp.realtime)
+        ct = cyclictest(rate, seconds, exp.realtime.sched_priority or 80)
+        cfg = (f"control_rate_hz = {rate}\n[trajectory]\nduration = {max(seconds, 6.0)}\n"
+               f"[encoder]\nrate_hz = {rate}\n[psd]\nrate_hz = {rate}\n[safety]\nsensor_timeout_periods = {20 * rate / 1000}\n")
+        r = _pair(bus_argv, cfg, False, work, f"rt{int(rate)}", seconds + 120)
+        t = r["timing"]
+        entry = {"controller": {"wake_jitter_us": t["wake_jitter_us"], "overruns": t["overruns"], "cycles": t["cycles"],
+                                "compute_us": t["compute_us"], "echo_latency_us": t["latency_us"], "result": r["result"]},
+                 "stdlib_loop": base, "cyclictest": ct}
+        b = base["wake_jitter_us"]["p99"]
+        entry["p99_ratio_vs_stdlib_loop"] = round(t["wake_jitter_us"]["p99"] / b, 2) if b else None
+        if ct and "wake_jitter_us" in ct and ct["wake_jitter_us"]["p99"]:
+            entry["p99_ratio_vs_cyclictest"] = round(t["wake_jitter_us"]["p99"] / ct["wake_jitter_us"]["p99"], 2)
+        res["jitter"][str(int(rate))] = entry
+    shutil.rmtree(work, ignore_errors=True)
+    return res

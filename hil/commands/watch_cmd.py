@@ -1,0 +1,88 @@
+"""`hil watch [--key K] [--raw]`: subscribe to a rig's live telemetry over Zenoh."""
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+
+from controller.errors import ConfigError
+from hil.config import TelemetryConfig
+from hil.telemetry import zenoh_config
+from hil.watch import WatchState, raw_line
+
+DEFAULT_CONNECT = f"{TelemetryConfig.listen},{TelemetryConfig.rig_listen}"
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("watch", help="live view of a running rig's telemetry (Zenoh)")
+    p.add_argument("--key", default=None, help="key expression (default <prefix>/<rig>/** , e.g. hil/crane1/**)")
+    p.add_argument("--rig-name", default=TelemetryConfig.rig_name, help="rig name (default crane1)")
+    p.add_argument("--raw", action="store_true", help="one JSON line per message on stdout, for piping")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh's own JSON5 config (replaces the options below)")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    p.add_argument("--zenoh-connect", default=DEFAULT_CONNECT, metavar="ENDPOINTS",
+                   help=f"where the processes listen (default {DEFAULT_CONNECT})")
+    p.add_argument("--zenoh-listen", default="", metavar="ENDPOINTS", help="also listen here (processes may connect)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import zenoh
+    cfg = TelemetryConfig(mode=args.zenoh_mode, connect=args.zenoh_connect, rig_name=args.rig_name,
+                          config_file=args.zenoh_config or "")
+    key = args.key or cfg.key("**")
+    state = WatchState()
+    lock = threading.Lock()
+
+    def on_sample(s):
+        k = str(s.key_expr)
+        try:
+            payload = json.loads(s.payload.to_bytes())
+        except ValueError:
+            payload = {"undecodable": s.payload.to_bytes().hex()}
+        if args.raw:
+            print(raw_line(k, payload), flush=True)
+        else:
+            with lock:
+                state.on_sample(k, payload)
+
+    def on_live(s):
+        k, alive = str(s.key_expr), s.kind == zenoh.SampleKind.PUT
+        if args.raw:
+            print(raw_line(k, liveliness="PUT" if alive else "DELETE"), flush=True)
+        else:
+            with lock:
+                state.on_liveliness(k, alive)
+
+    try:
+        session = zenoh.open(zenoh_config(cfg, args.zenoh_listen))
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(f"cannot open a Zenoh session ({exc}); check --zenoh-connect/--zenoh-config") from None
+    sub = session.declare_subscriber(key, on_sample)
+    live = session.liveliness().declare_subscriber(key, on_live, history=True)
+    if not args.raw:
+        print(f"watching {key} via {args.zenoh_config or args.zenoh_connect} (Ctrl-C to stop)", flush=True)
+    end = time.monotonic() + args.duration if args.duration else None
+    tty = sys.stdout.isatty()
+    try:
+        while end is None or time.monotonic() < end:
+            time.sleep(0.25)
+            if not args.raw:
+                with lock:
+                    view = state.render()
+                if tty:
+                    sys.stdout.write("\x1b[H\x1b[J" + view + "\n")
+                    sys.stdout.flush()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sub.undeclare()
+        live.undeclare()
+        session.close()
+    if not args.raw and not tty:
+        print(state.render())
+    return 0

@@ -1,0 +1,107 @@
+"""`hil watch`: the live subscription view of a running rig (docs/telemetry.md).
+
+`WatchState` folds the messages into the latest state, rates and events and renders a text view;
+the command refreshes it a few times a second (plain ANSI, no extra package), or with --raw
+prints one JSON line per message for piping.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import math
+import time
+
+
+
+class WatchState:
+    def __init__(self, window_s: float = 2.0):
+        self.alive: dict[str, bool] = {}
+        self.latest_row: dict | None = None
+        self.latest_timing: dict[str, dict] = {}
+        self.rig_state: dict | None = None
+        self.events: collections.deque = collections.deque(maxlen=10)
+        self.status: dict[str, dict] = {}
+        self.messages = 0
+        self.rows = 0
+        self.gaps = 0                      # telemetry cycles missing between messages
+        self._last_cycle: int | None = None
+        self._window = window_s
+        self._arrivals: collections.deque = collections.deque()   # (time, rows)
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        self.alive[key.rsplit("/", 1)[-1]] = alive
+
+    def on_sample(self, key: str, payload: dict, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        self.messages += 1
+        kind = key.rsplit("/", 1)[-1]
+        if key.endswith("/rig/state"):
+            self.rig_state = payload
+        elif kind == "telemetry":
+            cols, rows = payload["columns"], payload["rows"]
+            if rows:
+                first = rows[0][0]
+                if self._last_cycle is not None and first > self._last_cycle + 1:
+                    self.gaps += first - self._last_cycle - 1
+                if self._last_cycle is not None and first == 0:
+                    self.gaps = 0          # a new run
+                self._last_cycle = rows[-1][0]
+                self.latest_row = dict(zip(cols, rows[-1]))
+                self.rows += len(rows)
+                self._arrivals.append((now, len(rows)))
+        elif kind == "timing":
+            self.latest_timing[payload.get("process", "?")] = payload
+        elif kind == "events":
+            self.events.append(payload)
+        elif kind == "status":
+            self.status[payload.get("process", "?")] = payload
+
+    def row_rate(self, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        while self._arrivals and self._arrivals[0][0] < now - self._window:
+            self._arrivals.popleft()
+        return sum(n for _, n in self._arrivals) / self._window
+
+    def render(self, now: float | None = None) -> str:
+        out = []
+        procs = "  ".join(f"{p}: {'up' if a else 'gone'}" for p, a in sorted(self.alive.items())) or "none seen yet"
+        out.append(f"processes  {procs}")
+        out.append(f"telemetry  {self.row_rate(now):7.1f} cycles/s   {self.rows} cycles, {self.messages} messages, "
+                   f"{self.gaps} cycles missed")
+        r = self.latest_row
+        if r:
+            out.append(f"cycle {r['cycle']:>6}  t = {r['time']:7.3f} s   state {self._state()}")
+            out.append(f"  trolley_position {r['trolley_position']:8.4f} m   (cmd {r['trolley_position_cmd']:8.4f})"
+                       f"   position_error {r['position_error']:+.5f} m")
+            out.append(f"  sway_angle       {math.degrees(r['sway_angle']):+8.3f} deg (ref {math.degrees(r['sway_angle_cmd']):+.3f})"
+                       f"   sliding {r['sliding']:+.4f}")
+            out.append(f"  current_cmd      {r['current_cmd']:+8.3f} A{'  SATURATED' if r['saturated'] else ''}"
+                       f"   disturbance_estimate {r['disturbance_estimate']:+.3f}")
+        for proc, t in sorted(self.latest_timing.items()):
+            j = t.get("wake_jitter_us", {})
+            out.append(f"timing [{proc}]  jitter median/p99/max {j.get('median')}/{j.get('p99')}/{j.get('max')} us"
+                       f"   overruns {t.get('overruns_total')}   rejected {t.get('frames_rejected_total')}")
+        s = self.rig_state
+        if s:
+            out.append(f"rig        t = {s['t']:7.3f} s  x = {s['trolley_position']:.4f} m  sway = "
+                       f"{math.degrees(s['sway_angle']):+.3f} deg  drive {s['drive_state']}  fault {s['fault_code']}")
+        out.append("events")
+        for e in list(self.events)[-6:]:
+            out.append(f"  [{e.get('process')}] {e.get('kind')}: {e.get('text')}")
+        return "\n".join(out)
+
+    def _state(self) -> str:
+        for e in reversed(self.events):
+            if e.get("process") == "control" and e.get("kind") == "state":
+                return e["text"]
+        return "?"
+
+
+def raw_line(key: str, payload=None, liveliness: str | None = None) -> str:
+    rec = {"key": key, "t_recv": time.time()}
+    if liveliness is not None:
+        rec["liveliness"] = liveliness
+    else:
+        rec["payload"] = payload
+    return json.dumps(rec)
+

@@ -1,0 +1,66 @@
+"""`hil watch`: the view folds messages correctly, and the CLI works started before or after the run."""
+import json
+import time
+
+import pytest
+
+from hil.watch import WatchState
+from tests.conftest import progress_time
+from tests.hil.test_telemetry import _ports, udp_only
+
+COLS = ["cycle", "time", "trolley_position", "trolley_position_cmd", "position_error", "trolley_velocity",
+        "sway_angle", "sway_angle_cmd", "sliding", "disturbance_estimate", "accel_ref", "current_cmd", "saturated"]
+
+
+def msg(k0, n):
+    return {"v": 1, "columns": COLS, "rows": [[k, k * 1e-3, 0.3 + k * 1e-4, 0.3, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0,
+                                                0.0, 1.5, False] for k in range(k0, k0 + n)]}
+
+
+def test_watch_state_counts_cycles_gaps_and_rate_and_renders_the_latest_values():
+    w = WatchState(window_s=1.0)
+    w.on_liveliness("hil/crane1/alive/control", True)
+    w.on_sample("hil/crane1/telemetry", msg(0, 10), now=0.0)
+    w.on_sample("hil/crane1/telemetry", msg(15, 10), now=0.5)      # cycles 10-14 never arrived
+    w.on_sample("hil/crane1/events", {"process": "control", "kind": "state", "text": "RUNNING"}, now=0.5)
+    assert w.rows == 20 and w.gaps == 5
+    assert w.row_rate(now=0.9) == pytest.approx(20.0)
+    assert w.row_rate(now=1.2) == pytest.approx(10.0)               # the first batch left the window
+    view = w.render(now=0.9)
+    assert "cycle     24" in view and "state RUNNING" in view and "control: up" in view
+    assert "0.5730 deg" not in view and "+0.573 deg" in view        # sway shown in degrees
+    w.on_liveliness("hil/crane1/alive/control", False)
+    assert "control: gone" in w.render(now=0.9)
+
+
+def raw_records(proc):
+    return [json.loads(line) for line in proc.lines if line.startswith("{")]
+
+
+def test_watch_raw_started_before_and_after_the_controller(start_process, bus_args, tmp_path):
+    udp_only(bus_args)
+    cp, rp = next(_ports), next(_ports)
+    connect = f"tcp/127.0.0.1:{cp},tcp/127.0.0.1:{rp}"
+    before = start_process("watch", "--raw", "--zenoh-connect", connect, "--duration", "60")
+    ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(tmp_path / "run"),
+                        "--zenoh-listen", f"tcp/127.0.0.1:{cp}")
+    before.wait_line(lambda s: "alive/control" in s and "PUT" in s, timeout=30)
+    rig = start_process("rig", *bus_args[0], "--lockstep", "--zenoh-listen", f"tcp/127.0.0.1:{rp}")
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 2.0, timeout=120)
+    after = start_process("watch", "--raw", "--zenoh-connect", connect, "--duration", "60")
+    after.wait_line(lambda s: '"hil/crane1/telemetry"' in s, timeout=30)
+    ctl.p.wait(timeout=300)
+    ctl.stop()
+    rig.stop()
+    time.sleep(1.0)
+    for w in (before, after):
+        w.stop()
+    assert ctl.p.returncode == 0, ctl.output
+    first = [r for r in raw_records(before) if r["key"] == "hil/crane1/telemetry"]
+    late = [r for r in raw_records(after) if r["key"] == "hil/crane1/telemetry"]
+    cycles_first = [row[0] for r in first for row in r["payload"]["rows"]]
+    cycles_late = [row[0] for r in late for row in r["payload"]["rows"]]
+    assert cycles_first == list(range(15001))          # started before: every cycle
+    assert cycles_late[0] > 0 and cycles_late[-1] == 15000 and cycles_late == list(range(cycles_late[0], 15001))
+    gone = [r for r in raw_records(after) if r["key"] == "hil/crane1/alive/control" and r.get("liveliness")]
+    assert [r["liveliness"] for r in gone] == ["PUT", "DELETE"]
