@@ -123,7 +123,10 @@ def _pair(bus_argv: list[str], cfg_text: str, lockstep: bool, workdir: Path, tag
     cfg.write_text(cfg_text)
     mode = ["--lockstep"] if lockstep else []
     hil = [sys.executable, "-m", "hil.cli"]
-    rig = subprocess.Popen([*hil, "rig", *bus_argv, *mode, "--config", str(cfg)], stdout=subprocess.DEVNULL,
+    # a long drive watchdog: a host stall of > 20 ms (this shared machine has them) must not end the
+    # measurement early; the jitter figures then show the stall instead
+    rig = subprocess.Popen([*hil, "rig", *bus_argv, *mode, "--config", str(cfg), "--watchdog-ms", "500"],
+                           stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
     try:
         run_dir = workdir / tag
@@ -175,15 +178,31 @@ def run_bench(bus_argv: list[str], bus_kw: dict, seconds: float, rates: list[flo
         ct = cyclictest(rate, seconds, exp.realtime.sched_priority or 80)
         cfg = (f"control_rate_hz = {rate}\n[trajectory]\nduration = {max(seconds, 6.0)}\n"
                f"[encoder]\nrate_hz = {rate}\n[psd]\nrate_hz = {rate}\n[safety]\nsensor_timeout_periods = {20 * rate / 1000}\n")
-        r = _pair(bus_argv, cfg, False, work, f"rt{int(rate)}", seconds + 120)
-        t = r["timing"]
+        # telemetry on, with a live subscriber reading everything (hil watch --raw), then off
+        watcher = subprocess.Popen([sys.executable, "-m", "hil.cli", "watch", "--raw", "--duration",
+                                    str(seconds + 60)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            r = _pair(bus_argv, cfg, False, work, f"rt{int(rate)}", seconds + 120)
+        finally:
+            watcher.terminate()
+            watcher.wait()
+        r_off = _pair(bus_argv, cfg + "[telemetry]\nenabled = false\n", False, work, f"rt{int(rate)}off",
+                      seconds + 120)
+        t, t_off = r["timing"], r_off["timing"]
         entry = {"controller": {"wake_jitter_us": t["wake_jitter_us"], "overruns": t["overruns"], "cycles": t["cycles"],
-                                "compute_us": t["compute_us"], "echo_latency_us": t["latency_us"], "result": r["result"]},
+                                "overruns_per_1000": round(1000 * t["overruns"] / max(t["cycles"], 1), 2),
+                                "compute_us": t["compute_us"], "echo_latency_us": t["latency_us"], "result": r["result"],
+                                "telemetry": r.get("telemetry")},
+                 "controller_telemetry_off": {"wake_jitter_us": t_off["wake_jitter_us"], "overruns": t_off["overruns"],
+                                              "cycles": t_off["cycles"],
+                                              "compute_us": t_off["compute_us"], "result": r_off["result"]},
                  "stdlib_loop": base, "cyclictest": ct}
         b = base["wake_jitter_us"]["p99"]
         entry["p99_ratio_vs_stdlib_loop"] = round(t["wake_jitter_us"]["p99"] / b, 2) if b else None
         if ct and "wake_jitter_us" in ct and ct["wake_jitter_us"]["p99"]:
             entry["p99_ratio_vs_cyclictest"] = round(t["wake_jitter_us"]["p99"] / ct["wake_jitter_us"]["p99"], 2)
+        off = t_off["wake_jitter_us"]["p99"]
+        entry["p99_ratio_telemetry_on_vs_off"] = round(t["wake_jitter_us"]["p99"] / off, 2) if off else None
         res["jitter"][str(int(rate))] = entry
     shutil.rmtree(work, ignore_errors=True)
     return res

@@ -14,6 +14,7 @@ from pathlib import Path
 from controller.config import ControllerConfig, NominalParams, PdGains, SmcGains, TrajectoryConfig
 from controller.errors import ConfigError, require
 from controller.linkage import Linkage
+from drivers.protocol import ProtocolConfig
 from virtual_rig.plant import DisturbanceConfig, RigParams
 from virtual_rig.scenarios import scenario_overrides
 from virtual_rig.sensors import EncoderConfig, PsdConfig
@@ -115,6 +116,7 @@ class ExperimentConfig:
     safety: SafetyConfig = SafetyConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
+    protocol: ProtocolConfig = ProtocolConfig()    # CAN identifiers of protocol v1 (docs/protocol.md)
 
     def __post_init__(self) -> None:
         require(100.0 <= self.control_rate_hz <= 10000.0, "control_rate_hz", self.control_rate_hz,

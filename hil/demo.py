@@ -59,8 +59,10 @@ class Child:
 
 
 class Demo:
-    def __init__(self, exp: ExperimentConfig, bus_kw: dict, root: Path, out=print, live: bool | None = None):
+    def __init__(self, exp: ExperimentConfig, bus_kw: dict, root: Path, out=print, live: bool | None = None,
+                 rig_watchdog_ms: float = 100.0):
         self.exp, self.bus_kw, self.root, self.out = exp, bus_kw, root, out
+        self.rig_watchdog_ms = rig_watchdog_ms
         self.live = sys.stdout.isatty() if live is None else live
         self.children: list[Child] = []
         self._last_sec = -1
@@ -79,7 +81,7 @@ class Demo:
     def run_case(self, case: int, cfg_path: Path) -> dict:
         bus = bus_argv(self.bus_kw)
         run_dir = self.root / f"case{case}"
-        rig = Child(["rig", *bus, "--config", str(cfg_path)], "rig")
+        rig = Child(["rig", *bus, "--config", str(cfg_path), "--watchdog-ms", str(self.rig_watchdog_ms)], "rig")
         self.children.append(rig)
         ctl = Child(["control", *bus, "--config", str(cfg_path), "--case", str(case), "--run-dir", str(run_dir)],
                     "control")
@@ -123,7 +125,8 @@ class Demo:
         cfg_path.write_text(to_toml(self.exp))
         self.out(f"demo: virtual rig + controller on {describe(self.bus_kw)}, cases {cases}, "
                  f"{self.exp.trajectory.duration:g} s each in real time at {self.exp.control_rate_hz:g} Hz")
-        self.out(f"demo: sensor timeout {self.exp.safety.sensor_timeout_periods:g} control periods; "
+        self.out(f"demo: sensor timeout {self.exp.safety.sensor_timeout_periods:g} control periods, "
+                 f"virtual drive watchdog {self.rig_watchdog_ms:g} ms; "
                  f"run folder {self.root}")
         results: dict[int, dict] = {}
         try:

@@ -85,7 +85,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.toml").write_text(to_toml(exp))
     log = BusLog(run_dir / "bus.log", channel=channel)
-    link = RigLink(TappedBus(bus, log))
+    link = RigLink(TappedBus(bus, log), exp.protocol)
     proc_ref: list = []
     tel = observer = None
     if exp.telemetry.enabled:

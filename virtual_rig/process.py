@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import can
 
-from drivers.protocol import Codec, DriveCmd, FaultCode, ProtocolConfig, PsdStatus, Rejection, RigState
+from drivers.protocol import Codec, DriveCmd, FaultCode, PsdStatus, Rejection, RigState
 from hil.config import ExperimentConfig
 from hil.realtime import apply_realtime, restore_realtime, wait_until
 from virtual_rig.drive import DriveConfig, DriveModel
@@ -29,7 +29,6 @@ from virtual_rig.sensors import PsdCamera, encoder_counts
 class RigRunConfig:
     lockstep: bool = False
     drive: DriveConfig = DriveConfig()
-    protocol: ProtocolConfig = ProtocolConfig()
     status_period_s: float = 0.1          # RIG_STATUS at 10 Hz
     handshake_period_s: float = 0.05      # lockstep: re-send the first measurement until the first DRIVE_CMD
     inject_fault_at: float | None = None  # [s] after the first ENABLE
@@ -42,7 +41,7 @@ class RigProcess:
         self.plant = CranePlant(exp.rig, exp.disturbances)
         self.camera = PsdCamera(exp.psd)
         self.drive = DriveModel(run.drive, exp.rig.travel_min, exp.rig.travel_max)
-        self.codec = Codec(run.protocol, role="rig")
+        self.codec = Codec(exp.protocol, role="rig")
         self.stop_requested = False
         self.steps = 0
         self.overruns = 0
@@ -195,7 +194,9 @@ class RigProcess:
                     break
                 self._on_frame(msg, now)
             self.drive.check_watchdog(now)
-            if k > 0:
+            if k > 0 and self.t_enable is not None:
+                # at rest until the first ENABLE (as in lockstep): scenario disturbances count from
+                # it, and must not push a trolley nobody controls yet
                 self._step_plant(period)
             sample = self.camera.update(k * period, self.plant.state.theta)
             if sample is not None:

@@ -8,10 +8,12 @@ from drivers.bus import add_bus_options, bus_config_from_args, resolve
 from hil.commands.common import add_config_options, add_telemetry_options, config_from_args, parse_cases
 from hil.demo import Demo
 
-# The virtual rig is a Python process on a desktop OS: a few-ms stall now and then is normal there
-# and is not the rig failing. The demo allows 20 control periods (the drive's own watchdog, 20 ms);
-# `hil control` keeps the strict default of 5 for real rigs. A --config file decides over both.
+# The virtual rig is a Python process on a desktop OS: a stall of a few ms (tens on a shared VM)
+# now and then is normal there and is not the rig failing. The demo allows 20 control periods of
+# sensor silence and a 100 ms virtual drive watchdog; `hil control` keeps the strict default of
+# 5 periods and `hil rig` its 20 ms watchdog, for real rigs. A --config file decides the timeout.
 DEMO_SENSOR_TIMEOUT_PERIODS = 20.0
+DEMO_RIG_WATCHDOG_MS = 100.0
 
 
 def add_subparser(sub) -> None:
@@ -30,4 +32,4 @@ def run(args) -> int:
     cases = parse_cases(args.case)
     kw = resolve(bus_config_from_args(args))
     root = Path(args.out) / f"{time.strftime('%Y%m%d-%H%M%S')}-demo"
-    return Demo(exp, kw, root, out=lambda s: print(s, flush=True)).run(cases)
+    return Demo(exp, kw, root, out=lambda s: print(s, flush=True), rig_watchdog_ms=DEMO_RIG_WATCHDOG_MS).run(cases)

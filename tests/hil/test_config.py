@@ -51,3 +51,35 @@ def test_missing_file(tmp_path):
 def test_config_error_is_a_value_error():
     with pytest.raises(ValueError):
         ExperimentConfig(control_rate_hz=-1)
+
+
+def test_safety_realtime_and_telemetry_settings_are_validated_by_name(tmp_path):
+    from controller.errors import ConfigError
+    from hil.config import load_config
+    bad = {
+        "[safety]\nposition_min = 1.0\nposition_max = 0.5\n": "safety.position_min/position_max",
+        "[safety]\nsensor_timeout_periods = 0.5\n": "safety.sensor_timeout_periods",
+        "[realtime]\nsched_priority = 120\n": "realtime.sched_priority",
+        "[telemetry]\nlisten = \"127.0.0.1:7447\"\n": "telemetry.listen",
+        "[telemetry]\nrig_name = \"a/b\"\n": "telemetry.rig_name",
+        "[telemetry]\nmode = \"server\"\n": "telemetry.mode",
+        "[protocol]\nencoder_id = 0x110\n": "protocol ids",
+    }
+    for text, name in bad.items():
+        p = tmp_path / "bad.toml"
+        p.write_text(text)
+        try:
+            load_config(p)
+        except ConfigError as exc:
+            assert name in str(exc), (text, str(exc))
+        else:
+            raise AssertionError(f"accepted: {text}")
+    # a PSD slower than the timeout allows would stop every run: refused at start-up
+    p = tmp_path / "slow.toml"
+    p.write_text("[psd]\nrate_hz = 100.0\n")
+    try:
+        load_config(p)
+    except ConfigError as exc:
+        assert "slowest sensor" in str(exc)
+    else:
+        raise AssertionError("accepted a 100 Hz PSD with a 5 ms timeout")

@@ -15,9 +15,11 @@ from hil.simulate import run_offline
 from tests.conftest import progress_time
 
 PROTO = ProtocolConfig()
-# The virtual rig on this shared, noisy 2-core machine stalls for a few ms now and then; the
-# full real-time runs use 20 periods (the drive's own watchdog) so they test control, not the host.
+# This shared, noisy 2-core machine stalls a process for a few ms now and then (tens of ms at
+# worst): the real-time runs allow 20 periods of sensor silence and a 100 ms drive watchdog, so
+# they test control and the supervisor, not the host.
 TOLERANT = "[safety]\nsensor_timeout_periods = 20.0\n"
+RIG_WATCHDOG = ("--watchdog-ms", "100")
 
 
 def realtime_only(bus_args):
@@ -62,7 +64,7 @@ def run_pair(start_process, bus_args, tmp_path, tag, case=5, lockstep=True, conf
              ctl_extra=(), timeout=1200):
     mode = ("--lockstep",) if lockstep else ()
     cfg = ("--config", config) if config else ()
-    rig = start_process("rig", *bus_args[0], *mode, *cfg, *rig_extra)
+    rig = start_process("rig", *bus_args[0], *mode, *cfg, *(() if lockstep else RIG_WATCHDOG), *rig_extra)
     ctl = start_process("control", *bus_args[0], *mode, *cfg, "--case", str(case), "--run-dir",
                         str(tmp_path / tag), *ctl_extra)
     ctl.p.wait(timeout=timeout)
@@ -147,6 +149,10 @@ def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_
     assert m["max_overshoot"] == pytest.approx(off.max_overshoot, abs=0.005)
     assert m["steady_state_error"] == pytest.approx(off.steady_state_error, abs=0.002)
     assert m["sway_peak_to_peak"] == pytest.approx(off.sway_peak_to_peak, abs=0.05)
+    # the current command never exceeds the drive's 30 A; every cycle at the limit is counted
+    limit = load_config().controller.current_limit
+    assert np.abs(data["current_cmd"]).max() <= limit
+    assert res["saturated_cycles"] == np.count_nonzero(np.abs(data["current_cmd"]) >= limit - 1e-9)
     t = res["timing"]
     for key in ("median", "p99", "p99.9", "max"):
         assert t["wake_jitter_us"][key] is not None and t["wake_jitter_us"][key] >= 0
@@ -168,7 +174,7 @@ def stop_delay(frames) -> float:
 def test_realtime_silent_rig_stops_within_the_sensor_timeout(start_process, bus_args, tmp_path, how):
     realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
-    rig = start_process("rig", *bus_args[0])
+    rig = start_process("rig", *bus_args[0], *RIG_WATCHDOG)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / how), "--config", cfg)
     ctl.wait_line(lambda s: (progress_time(s) or 0) >= 1.0, timeout=60)
     if how == "kill":
@@ -215,7 +221,7 @@ def test_realtime_junk_frames_are_rejected_counted_and_the_run_completes(start_p
                                                                             test_bus):
     realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT + "[trajectory]\nduration = 6.0\n")
-    rig = start_process("rig", *bus_args[0], "--config", cfg)
+    rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "j"), "--config", cfg)
     ctl.wait_line(lambda s: (progress_time(s) or 0) >= 0.5, timeout=60)
     sent = {"bad_crc": 0, "wrong_length": 0}
@@ -239,7 +245,7 @@ def test_realtime_junk_frames_are_rejected_counted_and_the_run_completes(start_p
 def test_sigterm_disables_the_drive_and_keeps_the_recording(start_process, bus_args, tmp_path):
     realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
-    rig = start_process("rig", *bus_args[0])
+    rig = start_process("rig", *bus_args[0], *RIG_WATCHDOG)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "t"), "--config", cfg)
     ctl.wait_line(lambda s: (progress_time(s) or 0) >= 1.0, timeout=60)
     ctl.p.send_signal(signal.SIGTERM)

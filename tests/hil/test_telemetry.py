@@ -131,7 +131,7 @@ def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, bu
     cfg = tmp_path / "rt.toml"
     cfg.write_text("[safety]\nsensor_timeout_periods = 20.0\n[trajectory]\nduration = 8.0\n")
     p, out = probe(f"tcp/127.0.0.1:{cp}")
-    rig = start_process("rig", *bus_args[0], "--config", str(cfg), *rig_z)
+    rig = start_process("rig", *bus_args[0], "--config", str(cfg), "--watchdog-ms", "100", *rig_z)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--config", str(cfg), "--run-dir",
                         str(tmp_path / "run"), *ctl_z)
     wait_for_record(out, lambda r: r["type"] == "sample" and r["key"] == "hil/crane1/telemetry", timeout=30)

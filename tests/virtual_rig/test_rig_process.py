@@ -2,6 +2,7 @@
 import math
 import signal
 import time
+from pathlib import Path
 
 import can
 import pytest
@@ -11,8 +12,14 @@ from drivers.protocol import DriveFlags, EncoderStatus, RigState
 from tests.helpers import ENABLE, lockstep_exchange, wait_for
 
 
+NO_RT = Path(__file__).with_name("no_realtime.toml")
+
+
 def start_rig(start_process, bus_args, *extra):
-    return start_process("rig", *bus_args[0], *extra)
+    # Under emulation (vcan0 inside the VM) a SCHED_FIFO rig that cannot keep up never sleeps and
+    # starves the test process on its vCPU: real-time rigs there run at normal priority.
+    emulated = bus_args[0][1] == "socketcan" and "--lockstep" not in extra
+    return start_process("rig", *bus_args[0], *extra, *(("--config", str(NO_RT)) if emulated else ()))
 
 
 def first_contact(link, timeout=60.0):
@@ -123,3 +130,15 @@ def test_realtime_encoder_rate_within_one_percent(start_process, bus_args, test_
     rig.stop()
     s = rig.summary()
     assert s["encoder_rate_hz"] == pytest.approx(1000.0, rel=0.01)
+
+
+def test_realtime_rig_stays_at_rest_until_the_first_enable(start_process, bus_args, test_bus):
+    """The paper scenario's drag torque starts 1 s after ENABLE; before any ENABLE nothing moves."""
+    rig = start_rig(start_process, bus_args)
+    link = RigLink(test_bus)
+    first_contact(link)
+    first = link.encoder.counts
+    wait_for(lambda: False, 2.0, link)                # 2 s of frames, past the disturbance's start
+    assert link.encoder.frames > 100 and link.encoder.counts == first
+    assert abs(link.psd.sway_angle) < 1e-6
+    rig.stop()
