@@ -144,10 +144,13 @@ def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, bu
     assert ctl.p.returncode == 0, ctl.output
     res = json.loads((tmp_path / "run" / "result.json").read_text())
     assert res["complete"] and res["telemetry"]["active"]
-    # The publisher never blocks the cycle: what it could not hand to Zenoh is counted, and the
-    # overruns stay at the level of a run without subscriber on this machine (< 1 % of cycles).
+    # The publisher never blocks the cycle: what it could not hand to Zenoh is counted; a loop
+    # held up by it would stall for the whole freeze (here seconds) and fault the rig's 100 ms
+    # watchdog. Overruns stay at this noisy machine's level without subscriber (0.1-1.5 % of
+    # cycles; hil bench compares on/off properly): the margin is generous.
     assert res["telemetry"]["dropped"] + res["telemetry"]["rows_published"] == res["cycles"]
-    assert res["timing"]["overruns"] < 0.01 * res["cycles"]
+    assert res["timing"]["overruns"] < 0.05 * res["cycles"]
+    assert res["timing"]["wake_jitter_us"]["max"] < 100_000
     assert len(records(out)) > 0
 
 
