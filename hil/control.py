@@ -323,6 +323,9 @@ class ControlProcess:
                                "max": _pct(jit, 100)},
             "compute_us": {"median": _pct(comp, 50), "p99": _pct(comp, 99), "max": _pct(comp, 100)},
             "overruns": self.overruns,
+            # a stop found at a cycle's wake-up ends the run before that cycle counts: its lateness here
+            "stop_cycle_wake_jitter_us": (None if self.cycles >= len(self.timing) or np.isnan(self.timing[self.cycles, 1])
+                                          else round(float(self.timing[self.cycles, 1]), 2)),
             "latency_us": {"median": _pct(lat, 50), "p99": _pct(lat, 99), "max": _pct(lat, 100),
                            "measured": int(np.count_nonzero(~np.isnan(lat)))},
         }

@@ -96,7 +96,8 @@ class Demo:
                     self._progress(line)
                 elif line.startswith("control result "):
                     result = json.loads(line[len("control result "):])
-                elif line.startswith(("warning", "error", "realtime: ", "Traceback")):
+                elif line.startswith(("warning", "error", "Traceback")) or (
+                        line.startswith("realtime: ") and "skipped" in line):
                     self.out(("\n" if self.live else "") + "  control: " + line)
             seen = len(lines)
             if not ctl.alive() and not ctl._t.is_alive():
@@ -128,6 +129,10 @@ class Demo:
         self.out(f"demo: sensor timeout {self.exp.safety.sensor_timeout_periods:g} control periods, "
                  f"virtual drive watchdog {self.rig_watchdog_ms:g} ms; "
                  f"run folder {self.root}")
+        tel = self.exp.telemetry
+        if tel.enabled:
+            self.out(f"demo: live telemetry on Zenoh ({tel.listen}, {tel.rig_listen}); watch it from another "
+                     f"terminal with:  hil watch" + ("" if tel.rig_name == "crane1" else f" --rig-name {tel.rig_name}"))
         results: dict[int, dict] = {}
         try:
             for case in cases:

@@ -80,6 +80,8 @@ def timing_text(t: dict) -> str:
     if t["mode"] == "realtime":
         lines.append(f"  wake-up jitter [us]: {q(t['wake_jitter_us'], ('median', 'p99', 'p99.9', 'max'))}"
                      f"   overruns {t['overruns']}")
+    if t.get("stop_cycle_wake_jitter_us") is not None:
+        lines.append(f"  the cycle that found the stop woke {t['stop_cycle_wake_jitter_us']:.1f} us late")
     lines.append(f"  cycle compute [us]:  {q(t['compute_us'], ('median', 'p99', 'max'))}")
     lines.append(f"  DRIVE_CMD->ENCODER latency [us]: {q(t['latency_us'], ('median', 'p99', 'max'))}"
                  f"   ({t['latency_us']['measured']} echoes)")

@@ -1,13 +1,17 @@
 """Live telemetry over Eclipse Zenoh (docs/telemetry.md gives every key and message schema).
 
 The control loop only offers items to a `BoundedWorker` (a deque append); the worker thread
-batches and publishes them. If Zenoh cannot start, or a subscriber is slow or absent, telemetry
-is dropped and counted, and the loop goes on. Messages are JSON (UTF-8) so that a plain zenoh
+batches them and hands them to a publisher process that owns the Zenoh session
+(hil/telemetry_publisher.py), so Zenoh never runs inside the control process. If Zenoh cannot
+start, or a subscriber is slow or absent, telemetry is dropped and counted, and the loop goes on. Messages are JSON (UTF-8) so that a plain zenoh
 subscriber in any language can read them.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
+import select
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -45,38 +49,54 @@ def zenoh_config(cfg: TelemetryConfig, listen: str):
     return c
 
 
-class Telemetry:
-    """Publisher for one process ("control" or "rig"). `status()` answers the status queryable."""
+PUBLISHED = ("telemetry", "timing", "events", "rig/state")
+STATUS_PERIOD_S = 0.2
 
-    def __init__(self, cfg: TelemetryConfig, process: str, listen: str, status, status_key: str, warn=None):
+
+class Telemetry:
+    """Telemetry of one process ("control" or "rig"): a bounded queue and a worker thread here, the
+    Zenoh session in a child process (hil/telemetry_publisher.py). `status()` feeds the queryable."""
+
+    def __init__(self, cfg: TelemetryConfig, process: str, listen: str, status, status_key: str, warn=None,
+                 start_timeout_s: float = 20.0):
         self.cfg, self.process = cfg, process
         self._status = status
-        self.session = None
         self.error: str | None = None
         self.messages = 0
         self.rows = 0
         self.put_errors = 0
+        self._last_status = 0.0
         self._warn = warn or (lambda s: print(f"warning: {s}", file=sys.stderr, flush=True))
-        try:
-            import zenoh
-            self.session = zenoh.open(zenoh_config(cfg, listen))
-            self._pub = {name: self.session.declare_publisher(cfg.key(*name.split("/")),
-                                                              congestion_control=zenoh.CongestionControl.DROP)
-                         for name in ("telemetry", "timing", "events", "rig/state")}
-            self._token = self.session.liveliness().declare_token(cfg.key("alive", process))
-            self._queryable = self.session.declare_queryable(status_key, self._on_query)
-        except ConfigError:
-            raise
-        except Exception as exc:           # Zenoh failing to start must not stop the loop
-            self.error = f"{type(exc).__name__}: {exc}"
-            self._warn(f"telemetry off: Zenoh did not start ({self.error}); the run goes on without it")
-            self.session = None
+        self._child = self._start(cfg, process, listen, status_key, start_timeout_s)
+        self.started = self._child is not None
         self.worker = BoundedWorker("telemetry", None, maxsize=cfg.queue_size, poll_s=cfg.batch_ms / 1000.0,
                                     batch=self._publish)
 
+    def _start(self, cfg, process, listen, status_key, timeout):
+        if cfg.config_file and not Path(cfg.config_file).is_file():
+            raise ConfigError(f"telemetry.config_file {cfg.config_file!r}: no such file")
+        child = subprocess.Popen([sys.executable, "-m", "hil.telemetry_publisher"], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE)
+        header = {"cfg": dataclasses.asdict(cfg), "process": process, "listen": listen, "status_key": status_key}
+        answer = b""
+        try:
+            child.stdin.write(json.dumps(header).encode() + b"\n")
+            child.stdin.flush()
+            ready, _, _ = select.select([child.stdout], [], [], timeout)
+            answer = child.stdout.readline().strip() if ready else b"error no answer within %d s" % timeout
+        except OSError as exc:
+            answer = f"error {exc}".encode()
+        if answer == b"ready":
+            return child
+        self.error = answer.decode(errors="replace").removeprefix("error ") or "publisher process ended"
+        self._warn(f"telemetry off: Zenoh did not start ({self.error}); the run goes on without it")
+        child.kill()
+        child.wait()
+        return None
+
     @property
     def active(self) -> bool:
-        return self.session is not None
+        return self._child is not None
 
     # -- called from the loop: never blocks -----------------------------------------
     def cycle(self, k: int, row: tuple, saturated: bool) -> None:
@@ -93,55 +113,58 @@ class Telemetry:
         self.worker.offer((3, state))
 
     # -- the worker thread -----------------------------------------------------------
-    def _put(self, name: str, obj: dict) -> None:
-        if self.session is None:
-            return
-        try:
-            self._pub[name].put(json.dumps(obj))
-            self.messages += 1
-        except Exception:
-            self.put_errors += 1
-
     def _publish(self, items: list) -> None:
-        rows = []
+        if self._child is None:
+            return
+        lines, rows = [], []
         for it in items:
             kind = it[0]
             if kind == 0:
                 _, k, row, sat = it
                 rows.append([k, *row, bool(sat)])
             elif kind == 1:
-                self._put("events", it[1])
+                lines.append(("events", it[1]))
             elif kind == 2:
                 fig = it[1]() if callable(it[1]) else it[1]     # computed here, off the cycle
-                self._put("timing", {"process": self.process, **fig})
+                lines.append(("timing", {"process": self.process, **fig}))
             else:
-                self._put("rig/state", it[1])
+                lines.append(("rig/state", it[1]))
         for i in range(0, len(rows), MAX_ROWS_PER_MESSAGE):
-            chunk = rows[i:i + MAX_ROWS_PER_MESSAGE]
-            self._put("telemetry", {"v": SCHEMA_VERSION, "columns": TELEMETRY_COLUMNS, "rows": chunk})
-            if self.session is not None:
-                self.rows += len(chunk)
-
-    def _on_query(self, query) -> None:
+            lines.append(("telemetry", {"v": SCHEMA_VERSION, "columns": TELEMETRY_COLUMNS,
+                                        "rows": rows[i:i + MAX_ROWS_PER_MESSAGE]}))
+        now = time.monotonic()
+        if now - self._last_status >= STATUS_PERIOD_S:
+            self._last_status = now
+            try:
+                lines.append(("status", {"process": self.process, **self._status()}))
+            except Exception as exc:
+                self.error = f"status: {type(exc).__name__}: {exc}"
+        data = b"".join(f"{name}\t{json.dumps(obj, default=str)}\n".encode() for name, obj in lines)
         try:
-            body = {"process": self.process, **self._status()}
-            query.reply(query.key_expr, json.dumps(body, default=str))
-        except Exception as exc:
+            self._child.stdin.write(data)     # may block when Zenoh is slow: only this thread waits
+            self._child.stdin.flush()
+        except (OSError, ValueError) as exc:
             self.put_errors += 1
-            self.error = f"status query: {type(exc).__name__}: {exc}"
+            self.error = f"publisher process ended ({exc})"
+            self._child = None
+            return
+        self.messages += sum(1 for name, _ in lines if name != "status")
+        self.rows += len(rows)
 
     def close(self) -> dict:
         self.worker.close()
-        if self.session is not None:
+        child, self._child = self._child, None
+        if child is not None:
             try:
-                self._token.undeclare()
-                self.session.close()
-            except Exception as exc:
-                self.error = f"close: {exc}"
+                child.stdin.close()           # the publisher withdraws its token and ends
+                child.wait(10)
+            except (OSError, subprocess.TimeoutExpired):
+                child.kill()
+                child.wait()
         return self.stats()
 
     def stats(self) -> dict:
         w = self.worker.stats()
-        return {"active": self.active, "error": self.error, "messages": self.messages, "rows_published": self.rows,
-                "dropped": w["dropped"], "put_errors": self.put_errors, "worker_errors": w["errors"],
-                "worker_last_error": w["last_error"]}
+        return {"active": self.started, "error": self.error, "messages": self.messages,
+                "rows_published": self.rows, "dropped": w["dropped"], "put_errors": self.put_errors,
+                "worker_errors": w["errors"], "worker_last_error": w["last_error"]}

@@ -8,12 +8,12 @@ from drivers.bus import add_bus_options, bus_config_from_args, resolve
 from hil.commands.common import add_config_options, add_telemetry_options, config_from_args, parse_cases
 from hil.demo import Demo
 
-# The virtual rig is a Python process on a desktop OS: a stall of a few ms (tens on a shared VM)
-# now and then is normal there and is not the rig failing. The demo allows 20 control periods of
-# sensor silence and a 100 ms virtual drive watchdog; `hil control` keeps the strict default of
-# 5 periods and `hil rig` its 20 ms watchdog, for real rigs. A --config file decides the timeout.
-DEMO_SENSOR_TIMEOUT_PERIODS = 20.0
-DEMO_RIG_WATCHDOG_MS = 100.0
+# The virtual rig is a Python process on a desktop OS: a stall of a few ms (up to ~140 ms on a
+# shared VM) now and then is normal there and is not the rig failing. The demo allows 50 control
+# periods of sensor silence and a 250 ms virtual drive watchdog; `hil control` keeps the strict
+# default of 5 periods and `hil rig` its 20 ms watchdog, for real rigs. --config decides the timeout.
+DEMO_SENSOR_TIMEOUT_PERIODS = 50.0
+DEMO_RIG_WATCHDOG_MS = 250.0
 
 
 def add_subparser(sub) -> None:

@@ -15,11 +15,13 @@ from hil.simulate import run_offline
 from tests.conftest import progress_time
 
 PROTO = ProtocolConfig()
-# This shared, noisy 2-core machine stalls a process for a few ms now and then (tens of ms at
-# worst): the real-time runs allow 20 periods of sensor silence and a 100 ms drive watchdog, so
-# they test control and the supervisor, not the host.
-TOLERANT = "[safety]\nsensor_timeout_periods = 20.0\n"
-RIG_WATCHDOG = ("--watchdog-ms", "100")
+# This shared, noisy 2-core VM stalls a process for a few ms now and then, and for 20-140 ms a
+# few times an hour even at SCHED_FIFO (measured: docs/performance.md). The real-time runs allow
+# 100 periods of sensor silence and a 300 ms drive watchdog, so they test control and the
+# supervisor, not the host; the supervisor's reaction to silence is measured against that limit.
+TIMEOUT_PERIODS = 100
+TOLERANT = f"[safety]\nsensor_timeout_periods = {TIMEOUT_PERIODS}.0\n"
+RIG_WATCHDOG = ("--watchdog-ms", "300")
 
 
 def realtime_only(bus_args):
@@ -193,8 +195,8 @@ def test_realtime_silent_rig_stops_within_the_sensor_timeout(start_process, bus_
     res, data = load_run(tmp_path / how)
     assert res["result"].startswith(("encoder silent", "PSD camera silent")), res["result"]
     frames = check_recording_complete(tmp_path / how, res, data)
-    # 20 periods = 20 ms, plus one period to notice, plus a margin for a shared machine
-    assert stop_delay(frames) < 0.020 + 0.001 + 0.05
+    # the timeout (100 periods = 100 ms), plus one period to notice, plus a margin for this machine
+    assert stop_delay(frames) < TIMEOUT_PERIODS * 0.001 + 0.001 + 0.05
 
 
 def test_realtime_injected_fault_and_sway_limit_stop_the_run(start_process, bus_args, tmp_path):

@@ -8,7 +8,7 @@ import pytest
 
 from tests.conftest import progress_time
 
-SHORT = "[safety]\nsensor_timeout_periods = 20.0\n[trajectory]\nduration = 6.0\n"
+SHORT = "[safety]\nsensor_timeout_periods = 100.0\n[trajectory]\nduration = 6.0\n"
 
 
 def pids(output: str) -> list[int]:
@@ -37,7 +37,7 @@ def test_demo_runs_a_case_prints_results_and_report_reproduces_them(start_proces
     demo.p.wait(timeout=120)
     out = demo.stop()
     assert demo.p.returncode == 0, out
-    assert "Table II over the bus" in out and "wake-up jitter [us]" in out
+    assert "Table II over the bus" in out and "wake-up jitter [us]" in out and "hil watch" in out
     assert all(gone(p) for p in pids(out))
     case_dir = demo_dir(tmp_path / "runs") / "case5"
     res = json.loads((case_dir / "result.json").read_text())

@@ -129,9 +129,9 @@ def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, bu
     cp, rp = next(_ports), next(_ports)
     ctl_z, rig_z = zenoh_args(cp, rp)
     cfg = tmp_path / "rt.toml"
-    cfg.write_text("[safety]\nsensor_timeout_periods = 20.0\n[trajectory]\nduration = 8.0\n")
+    cfg.write_text("[safety]\nsensor_timeout_periods = 100.0\n[trajectory]\nduration = 8.0\n")
     p, out = probe(f"tcp/127.0.0.1:{cp}")
-    rig = start_process("rig", *bus_args[0], "--config", str(cfg), "--watchdog-ms", "100", *rig_z)
+    rig = start_process("rig", *bus_args[0], "--config", str(cfg), "--watchdog-ms", "300", *rig_z)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--config", str(cfg), "--run-dir",
                         str(tmp_path / "run"), *ctl_z)
     wait_for_record(out, lambda r: r["type"] == "sample" and r["key"] == "hil/crane1/telemetry", timeout=30)
@@ -145,7 +145,7 @@ def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, bu
     res = json.loads((tmp_path / "run" / "result.json").read_text())
     assert res["complete"] and res["telemetry"]["active"]
     # The publisher never blocks the cycle: what it could not hand to Zenoh is counted; a loop
-    # held up by it would stall for the whole freeze (here seconds) and fault the rig's 100 ms
+    # held up by it would stall for the whole freeze (here seconds) and fault the rig's 300 ms
     # watchdog. Overruns stay at this noisy machine's level without subscriber (0.1-1.5 % of
     # cycles; hil bench compares on/off properly): the margin is generous.
     assert res["telemetry"]["dropped"] + res["telemetry"]["rows_published"] == res["cycles"]
