@@ -57,6 +57,16 @@ def bus_args(request):
 
 
 @pytest.fixture
+def udp_bus_args(request):
+    """The host bus only, for tests whose subject does not depend on the CAN interface (telemetry)."""
+    port = next(_ports)
+    counts = request.config._hil_bus_counts
+    counts["udp_multicast"] = counts.get("udp_multicast", 0) + 1
+    return (["-i", "udp_multicast", "-c", "239.74.163.2", "--bus-opt", f"port={port}"],
+            BusConfig("udp_multicast", "239.74.163.2", None, {"port": port}))
+
+
+@pytest.fixture
 def test_bus(bus_args):
     bus = open_bus(bus_args[1])
     yield bus

@@ -61,13 +61,8 @@ def zenoh_args(ctl_port: int, rig_port: int, rig_name: str = "crane1") -> tuple[
             ["--zenoh-listen", f"tcp/127.0.0.1:{rig_port}", *common])
 
 
-def udp_only(bus_args):
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("telemetry does not depend on the CAN interface; its tests run on the host bus")
-
-
-def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start_process, bus_args, tmp_path, probe):
-    udp_only(bus_args)
+def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start_process, udp_bus_args, tmp_path, probe):
+    bus_args = udp_bus_args
     port = next(_ports)
     # the subscriber listens and both processes connect to it: connected before their first message
     ctl_z = rig_z = ["--zenoh-listen", "", "--zenoh-connect", f"tcp/127.0.0.1:{port}"]
@@ -124,8 +119,8 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
         assert (key, True) in live and (key, False) in live   # appeared and vanished
 
 
-def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, bus_args, tmp_path, probe):
-    udp_only(bus_args)
+def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, udp_bus_args, tmp_path, probe):
+    bus_args = udp_bus_args
     cp, rp = next(_ports), next(_ports)
     ctl_z, rig_z = zenoh_args(cp, rp)
     cfg = tmp_path / "rt.toml"
@@ -154,8 +149,8 @@ def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, bu
     assert len(records(out)) > 0
 
 
-def test_zenoh_that_cannot_start_is_reported_and_the_run_goes_on(start_process, bus_args, tmp_path):
-    udp_only(bus_args)
+def test_zenoh_that_cannot_start_is_reported_and_the_run_goes_on(start_process, udp_bus_args, tmp_path):
+    bus_args = udp_bus_args
     import socket
     cfg = tmp_path / "short.toml"
     cfg.write_text("[trajectory]\nduration = 6.0\n")
