@@ -9,8 +9,10 @@ subscriber in any language can read them.
 from __future__ import annotations
 
 import dataclasses
+from array import array
 import json
 import select
+import struct
 import subprocess
 import sys
 import time
@@ -50,6 +52,12 @@ def zenoh_config(cfg: TelemetryConfig, listen: str):
 
 
 PUBLISHED = ("telemetry", "timing", "events", "rig/state")
+ROW_WIDTH = len(TELEMETRY_COLUMNS)
+
+
+def _json_frame(name: str, obj) -> bytes:
+    body = name.encode() + b"\t" + json.dumps(obj, default=str).encode()
+    return b"J" + struct.pack("<I", len(body)) + body
 STATUS_PERIOD_S = 0.2
 
 
@@ -114,42 +122,48 @@ class Telemetry:
 
     # -- the worker thread -----------------------------------------------------------
     def _publish(self, items: list) -> None:
+        """Frames to the publisher: rows as packed doubles (cheap here: the GIL is shared with the
+        loop), the rare rest as JSON; the publisher process does the JSON of the rows."""
         if self._child is None:
             return
-        lines, rows = [], []
+        rows = array("d")
+        frames, n_rows, n_msgs = [], 0, 0
         for it in items:
             kind = it[0]
             if kind == 0:
                 _, k, row, sat = it
-                rows.append([k, *row, bool(sat)])
+                rows.append(k)
+                rows.extend(row)
+                rows.append(1.0 if sat else 0.0)
+                n_rows += 1
             elif kind == 1:
-                lines.append(("events", it[1]))
+                frames.append(_json_frame("events", it[1]))
             elif kind == 2:
                 fig = it[1]() if callable(it[1]) else it[1]     # computed here, off the cycle
-                lines.append(("timing", {"process": self.process, **fig}))
+                frames.append(_json_frame("timing", {"process": self.process, **fig}))
             else:
-                lines.append(("rig/state", it[1]))
-        for i in range(0, len(rows), MAX_ROWS_PER_MESSAGE):
-            lines.append(("telemetry", {"v": SCHEMA_VERSION, "columns": TELEMETRY_COLUMNS,
-                                        "rows": rows[i:i + MAX_ROWS_PER_MESSAGE]}))
+                frames.append(_json_frame("rig/state", it[1]))
+        n_msgs = len(frames) + -(-n_rows // MAX_ROWS_PER_MESSAGE)
+        if n_rows:
+            data = rows.tobytes()
+            frames.append(b"R" + struct.pack("<I", len(data)) + data)
         now = time.monotonic()
         if now - self._last_status >= STATUS_PERIOD_S:
             self._last_status = now
             try:
-                lines.append(("status", {"process": self.process, **self._status()}))
+                frames.append(_json_frame("status", {"process": self.process, **self._status()}))
             except Exception as exc:
                 self.error = f"status: {type(exc).__name__}: {exc}"
-        data = b"".join(f"{name}\t{json.dumps(obj, default=str)}\n".encode() for name, obj in lines)
         try:
-            self._child.stdin.write(data)     # may block when Zenoh is slow: only this thread waits
+            self._child.stdin.write(b"".join(frames))   # may block when Zenoh is slow: only this thread waits
             self._child.stdin.flush()
         except (OSError, ValueError) as exc:
             self.put_errors += 1
             self.error = f"publisher process ended ({exc})"
             self._child = None
             return
-        self.messages += sum(1 for name, _ in lines if name != "status")
-        self.rows += len(rows)
+        self.messages += n_msgs
+        self.rows += n_rows
 
     def close(self) -> dict:
         self.worker.close()

@@ -3,23 +3,35 @@
 Why a process: the Zenoh binding may hold the interpreter lock inside a call (and runs its own
 threads); in the control process that could stall the cycle. Here it cannot. The parent
 (hil/telemetry.py) writes one header line (JSON: config, process name, listen endpoints, status
-key), then lines `<name>\\t<json>`; `status` lines replace the answer of the status queryable, the
-others are published under `<prefix>/<rig>/<name>`. This process answers `ready` or
+key), then frames `kind (1 byte) + length (uint32 LE) + body`: `R` = telemetry rows as packed
+float64 (TELEMETRY_COLUMNS wide), turned into JSON batches here; `J` = `<name>\\t<json>`, where
+`status` replaces the status queryable's answer and the others are published under
+`<prefix>/<rig>/<name>`. This process answers `ready` or
 `error <text>` on stdout once, and ends when its stdin closes (the parent ended or died), which
 also withdraws its liveliness token.
 """
 from __future__ import annotations
 
 import json
+import struct
 import sys
+from array import array
 
 from hil.config import TelemetryConfig
-from hil.telemetry import PUBLISHED, zenoh_config
+from hil.telemetry import (MAX_ROWS_PER_MESSAGE, PUBLISHED, ROW_WIDTH, SCHEMA_VERSION, TELEMETRY_COLUMNS,
+                           zenoh_config)
+
+
+def _put(pub, payload) -> None:
+    try:
+        pub.put(payload)
+    except Exception:        # a publication that fails is lost, like one Zenoh drops under congestion
+        pass
 
 
 def main() -> int:
     import zenoh
-    header = json.loads(sys.stdin.readline())
+    header = json.loads(sys.stdin.buffer.readline())   # binary from the start: frames follow
     cfg = TelemetryConfig(**header["cfg"])
     latest_status = [b"{}"]
     try:
@@ -37,20 +49,30 @@ def main() -> int:
         print(f"error {type(exc).__name__}: {exc}".replace("\n", " "), flush=True)
         return 1
     print("ready", flush=True)
-    dropped = 0
-    for line in sys.stdin.buffer:
-        name, _, payload = line.rstrip(b"\n").partition(b"\t")
+    inp = sys.stdin.buffer
+    tele = pubs[b"telemetry"]
+    while True:
+        head = inp.read(5)
+        if len(head) < 5:
+            break                                # the parent closed the pipe (or died)
+        kind, size = head[:1], struct.unpack("<I", head[1:])[0]
+        body = inp.read(size)
+        if len(body) < size:
+            break
+        if kind == b"R":                         # rows of packed doubles -> JSON batches
+            flat = array("d")
+            flat.frombytes(body)
+            rows = [[int(flat[i]), *flat[i + 1:i + ROW_WIDTH - 1], bool(flat[i + ROW_WIDTH - 1])]
+                    for i in range(0, len(flat), ROW_WIDTH)]
+            for j in range(0, len(rows), MAX_ROWS_PER_MESSAGE):
+                _put(tele, json.dumps({"v": SCHEMA_VERSION, "columns": TELEMETRY_COLUMNS,
+                                       "rows": rows[j:j + MAX_ROWS_PER_MESSAGE]}))
+            continue
+        name, _, payload = body.partition(b"\t")
         if name == b"status":
             latest_status[0] = payload
-            continue
-        pub = pubs.get(name)
-        if pub is None:
-            dropped += 1
-            continue
-        try:
-            pub.put(payload)
-        except Exception:
-            dropped += 1
+        elif name in pubs:
+            _put(pubs[name], payload)
     queryable.undeclare()
     token.undeclare()
     session.close()
