@@ -15,13 +15,15 @@ from typing import Callable
 
 class BoundedWorker:
     def __init__(self, name: str, handle: Callable[[object], None], maxsize: int = 100_000,
-                 poll_s: float = 0.005, batch: Callable[[list], None] | None = None):
-        """`handle(item)` per item, or `batch(items)` per wake-up (whichever is given)."""
+                 poll_s: float = 0.005, batch: Callable[[list], None] | None = None, idle_calls: bool = False):
+        """`handle(item)` per item, or `batch(items)` per wake-up (whichever is given);
+        `idle_calls`: call `batch([])` on wake-ups with nothing queued too (periodic work)."""
         self.name = name
         self.maxsize = maxsize
         self._dq: deque = deque()
         self._handle, self._batch = handle, batch
         self._poll = poll_s
+        self._idle_calls = idle_calls and batch is not None
         self._closing = threading.Event()
         self.offered = 0
         self.dropped = 0
@@ -65,6 +67,8 @@ class BoundedWorker:
             if items:
                 self._process(items)
             else:
+                if self._idle_calls:
+                    self._process(items)
                 time.sleep(self._poll)
         self._process(self._take_all())
 

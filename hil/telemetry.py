@@ -78,7 +78,7 @@ class Telemetry:
         self._child = self._start(cfg, process, listen, status_key, start_timeout_s)
         self.started = self._child is not None
         self.worker = BoundedWorker("telemetry", None, maxsize=cfg.queue_size, poll_s=cfg.batch_ms / 1000.0,
-                                    batch=self._publish)
+                                    batch=self._publish, idle_calls=True)
 
     def _start(self, cfg, process, listen, status_key, timeout):
         if cfg.config_file and not Path(cfg.config_file).is_file():
@@ -124,7 +124,7 @@ class Telemetry:
     def _publish(self, items: list) -> None:
         """Frames to the publisher: rows as packed doubles (cheap here: the GIL is shared with the
         loop), the rare rest as JSON; the publisher process does the JSON of the rows."""
-        if self._child is None:
+        if self._child is None or (not items and time.monotonic() - self._last_status < STATUS_PERIOD_S):
             return
         rows = array("d")
         frames, n_rows, n_msgs = [], 0, 0

@@ -33,7 +33,7 @@ def main() -> int:
     import zenoh
     header = json.loads(sys.stdin.buffer.readline())   # binary from the start: frames follow
     cfg = TelemetryConfig(**header["cfg"])
-    latest_status = [b"{}"]
+    latest_status = [json.dumps({"process": header["process"], "state": "STARTING"}).encode()]
     try:
         session = zenoh.open(zenoh_config(cfg, header["listen"]))
         pubs = {name.encode(): session.declare_publisher(cfg.key(*name.split("/")),

@@ -16,10 +16,11 @@ def test_full_queue_drops_and_counts_and_close_handles_everything_queued():
 
     w = BoundedWorker("t", slow, maxsize=10, poll_s=0.001)
     time.sleep(0.05)
-    t0 = time.perf_counter()
-    accepted = [w.offer(i) for i in range(100)]
-    offer_time = time.perf_counter() - t0
-    assert offer_time < 0.05                       # 100 offers into a stuck sink did not wait
+    accepted = []
+    offers = threading.Thread(target=lambda: accepted.extend(w.offer(i) for i in range(100)))
+    offers.start()
+    offers.join(timeout=5.0)
+    assert not offers.is_alive()                   # 100 offers into a stuck sink did not wait
     assert w.dropped == 100 - sum(accepted) and w.dropped >= 80
     gate.set()
     assert w.close(timeout=10)

@@ -74,8 +74,10 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
                         "--run-dir", str(tmp_path / "run"), *ctl_z)
     wait_for_record(out, lambda r: r["type"] == "liveliness" and r["key"] == "hil/crane1/alive/control"
                     and "PUT" in r["kind"], timeout=60)
+    wait_for_record(out, lambda r: r["type"] == "reply" and r["payload"].get("process") == "control"
+                    and r["payload"].get("state") == "WAIT_SENSORS", timeout=30)
     rig = start_process("rig", *bus_args[0], "--lockstep", "--config", str(cfg), *rig_z)
-    wait_for_record(out, lambda r: r["type"] == "reply" and r["payload"]["process"] == "rig", timeout=60)
+    wait_for_record(out, lambda r: r["type"] == "reply" and r["payload"].get("process") == "rig", timeout=60)
     ctl.p.wait(timeout=300)
     ctl.stop()
     assert ctl.p.returncode == 0, ctl.output
@@ -110,8 +112,9 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
     assert rig_state and max(s["trolley_position"] for s in rig_state) > 1.0
 
     replies = [r["payload"] for r in recs if r["type"] == "reply"]
-    ctl_replies = [r for r in replies if r["process"] == "control"]
-    assert any(r["state"] == "RUNNING" for r in ctl_replies) or any(r["state"] == "WAIT_SENSORS" for r in ctl_replies)
+    ctl_replies = [r for r in replies if r.get("process") == "control" and "config" in r]
+    # answered while waiting for the rig (the test held the rig back until it did)
+    assert any(r["state"] == "WAIT_SENSORS" for r in ctl_replies)
     assert ctl_replies[0]["config"]["control_rate_hz"] == 1000.0 and ctl_replies[0]["case"] == 5
     live = [(r["key"], "PUT" in r["kind"]) for r in recs if r["type"] == "liveliness"]
     for proc in ("control", "rig"):
