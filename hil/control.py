@@ -66,6 +66,7 @@ class ControlProcess:
         self.observer = observer
         self.period = exp.dt
         self.sensor_timeout = exp.safety.sensor_timeout_periods * self.period
+        self.sway_limit = math.radians(exp.safety.sway_limit_deg)   # [rad], checked every cycle
         self.stop_signal: str | None = None         # set from a signal handler
         self.state = "DISABLED"
         self.events: list[dict] = []
@@ -151,7 +152,7 @@ class ControlProcess:
         if not s.position_min <= x <= s.position_max:
             raise StopRun(f"trolley_position {x:.4f} m outside the soft limits [{s.position_min}, {s.position_max}] m")
         sway = link.psd.sway_angle
-        if abs(sway) > math.radians(s.sway_limit_deg):
+        if abs(sway) > self.sway_limit:
             raise StopRun(f"sway_angle {math.degrees(sway):.2f} deg beyond the limit +-{s.sway_limit_deg} deg")
 
     # -- one RUNNING cycle -------------------------------------------------------

@@ -56,7 +56,3 @@ class TappedBus:
 
     def shutdown(self) -> None:
         self._bus.shutdown()
-
-    @property
-    def channel_info(self) -> str:
-        return getattr(self._bus, "channel_info", "")

@@ -8,6 +8,7 @@ result.json (result, timing figures, frame statistics, events, Table II metrics)
 from __future__ import annotations
 
 import json
+import math
 import signal
 import sys
 import threading
@@ -48,7 +49,7 @@ class Progress(threading.Thread):
         r = p.rows[k]
         jit = p.window_max_jitter_us
         p.window_max_jitter_us = 0.0
-        return (f"progress t={r[0]:6.2f} s  x={r[1]:.4f} m  sway={r[5] * 57.29577951308232:+6.3f} deg  "
+        return (f"progress t={r[0]:6.2f} s  x={r[1]:.4f} m  sway={math.degrees(r[5]):+6.3f} deg  "
                 f"i={r[10]:+7.3f} A  jitter(max)={jit:6.1f} us  overruns={p.overruns}")
 
     def run(self) -> None:
