@@ -1,11 +1,16 @@
 """Opening a CAN bus the way python-can's own tools do: -i/-c/-b, python-can's config file and
 CAN_* environment variables. With nothing configured: SocketCAN vcan0 if it exists, else the
-host-local udp_multicast bus with hop limit 0 (frames never leave this host).
+host-local `crane_local` bus (drivers/localbus.py: Unix datagram sockets in a 0700 folder, so only
+this user's processes on this host can send or receive; no network socket at all).
+
+udp_multicast stays available as an explicit choice, with hop limit 0 by default; but python-can
+binds it to 0.0.0.0, so other hosts can send to it: a warning says so (docs/deployment.md).
 """
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 from dataclasses import dataclass, field
 
 import can
@@ -14,6 +19,10 @@ from controller.errors import ConfigError, HilError
 
 DEFAULT_GROUP = "239.74.163.2"
 DEFAULT_PORT = 43113
+DEFAULT_LOCAL_CHANNEL = "crane"
+UDP_WARNING = ("udp_multicast: python-can binds this bus to 0.0.0.0, so any host that can reach this one "
+               "can send frames on it (and command the drive); use crane_local (the default) unless the "
+               "host is isolated (docs/deployment.md)")
 
 
 class BusError(HilError, OSError):
@@ -30,7 +39,7 @@ class BusConfig:
 
 def add_bus_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("bus (as python-can's tools; also CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE and ~/.canrc)")
-    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, kvaser, udp_multicast")
+    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, kvaser, crane_local (default without vcan0)")
     g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0, PCAN_USBBUS1, or a multicast group")
     g.add_argument("-b", "--bitrate", type=int, help="bitrate [bit/s] (protocol v1: 1000000)")
     g.add_argument("--bus-opt", action="append", default=[], metavar="KEY=VALUE",
@@ -66,14 +75,17 @@ def resolve(cfg: BusConfig) -> dict:
         if vcan0_present():
             kw = {"interface": "socketcan", "channel": "vcan0", **given}
         else:
-            kw = {"interface": "udp_multicast", "channel": DEFAULT_GROUP, "port": DEFAULT_PORT, **given}
+            kw = {"interface": "crane_local", "channel": DEFAULT_LOCAL_CHANNEL, **given}
     if kw["interface"] == "udp_multicast":
         kw.setdefault("hop_limit", 0)        # never send off the host by default
         kw.setdefault("port", DEFAULT_PORT)
         kw["channel"] = kw.get("channel") or DEFAULT_GROUP
         kw.pop("bitrate", None)
     kw = {k: v for k, v in kw.items() if v is not None}
-    kw.pop("timing", None) if kw.get("interface") in ("udp_multicast", "virtual") else None
+    if kw["interface"] == "crane_local":
+        kw["channel"] = kw.get("channel") or DEFAULT_LOCAL_CHANNEL
+        kw.pop("bitrate", None)
+    kw.pop("timing", None) if kw.get("interface") in ("udp_multicast", "virtual", "crane_local") else None
     return kw
 
 
@@ -82,8 +94,11 @@ def describe(kw: dict) -> str:
     return f"{kw.get('interface')}:{kw.get('channel')}" + (f" ({extra})" if extra else "")
 
 
-def open_bus(cfg: BusConfig = BusConfig()) -> can.BusABC:
+def open_bus(cfg: BusConfig = BusConfig(), warn=None) -> can.BusABC:
+    """The bus `cfg` means; `warn(text)` gets the udp_multicast exposure warning (default: stderr)."""
     kw = resolve(cfg)
+    if kw["interface"] == "udp_multicast":
+        (warn or (lambda t: print(f"warning: {t}", file=sys.stderr, flush=True)))(UDP_WARNING)
     try:
         return can.Bus(**kw)
     except (can.CanError, OSError, ValueError, ImportError) as exc:

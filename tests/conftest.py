@@ -1,7 +1,8 @@
 """Fixtures that start real processes on real buses, and always clean them up.
 
-Buses: `udp_multicast` (hop limit 0, a port of its own per test) everywhere; SocketCAN `vcan0`
-wherever it exists (inside scripts/vcan-vm); otherwise those tests skip with the reason.
+Buses: `crane_local` (the default host-local bus, a channel of its own per test) everywhere;
+SocketCAN `vcan0` wherever it exists (inside scripts/vcan-vm); otherwise those tests skip with the
+reason. `udp_multicast` only where a test is about it (its exposure, its junk datagrams).
 Set HIL_REQUIRE_VCAN=1 to turn such a skip into a failure (the CI's VM lane does).
 """
 from __future__ import annotations
@@ -19,6 +20,12 @@ import pytest
 from drivers.bus import BusConfig, open_bus, vcan0_present
 
 _ports = itertools.count(43200 + (os.getpid() % 500) * 4)
+_channels = itertools.count()
+
+
+def _local_channel() -> tuple[list[str], BusConfig]:
+    ch = f"t{os.getpid()}-{next(_channels)}"
+    return ["-i", "crane_local", "-c", ch], BusConfig("crane_local", ch)
 
 
 def pytest_configure(config):
@@ -32,7 +39,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         terminalreporter.write_line(f"buses exercised: {text}")
 
 
-BUS_KINDS = ["udp_multicast", "socketcan"]
+BUS_KINDS = ["local", "socketcan"]
 
 
 @pytest.fixture(params=BUS_KINDS)
@@ -48,17 +55,23 @@ def bus_args(request):
     else:
         if os.environ.get("HIL_REQUIRE_VCAN") == "1" and os.environ.get("HIL_VCAN_ONLY") == "1":
             pytest.skip("vcan-only lane")
-        port = next(_ports)
-        args = ["-i", "udp_multicast", "-c", "239.74.163.2", "--bus-opt", f"port={port}"]
-        cfg = BusConfig("udp_multicast", "239.74.163.2", None, {"port": port})
+        args, cfg = _local_channel()
     counts = request.config._hil_bus_counts
     counts[f"{kind}"] = counts.get(kind, 0) + 1
     return args, cfg
 
 
 @pytest.fixture
-def udp_bus_args(request):
+def host_bus_args(request):
     """The host bus only, for tests whose subject does not depend on the CAN interface (telemetry)."""
+    counts = request.config._hil_bus_counts
+    counts["local"] = counts.get("local", 0) + 1
+    return _local_channel()
+
+
+@pytest.fixture
+def udp_bus_args(request):
+    """python-can's udp_multicast (hop limit 0, a port of its own), for tests about that interface."""
     port = next(_ports)
     counts = request.config._hil_bus_counts
     counts["udp_multicast"] = counts.get("udp_multicast", 0) + 1

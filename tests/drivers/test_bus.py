@@ -9,7 +9,7 @@ from drivers.devices import RigLink
 from drivers.protocol import Codec, EncoderFrame
 
 
-def test_default_is_vcan0_or_host_local_multicast(monkeypatch):
+def test_default_is_vcan0_or_the_host_local_bus(monkeypatch):
     for k in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
         monkeypatch.delenv(k, raising=False)
     monkeypatch.setattr(can, "rc", {})
@@ -18,8 +18,7 @@ def test_default_is_vcan0_or_host_local_multicast(monkeypatch):
     if vcan0_present():
         assert kw == {"interface": "socketcan", "channel": "vcan0"}
     else:
-        assert kw["interface"] == "udp_multicast" and kw["hop_limit"] == 0
-        assert kw["channel"].startswith("239.")
+        assert kw == {"interface": "crane_local", "channel": "crane"}
 
 
 def test_environment_is_honoured_like_python_can(monkeypatch):

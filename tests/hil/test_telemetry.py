@@ -61,8 +61,8 @@ def zenoh_args(ctl_port: int, rig_port: int, rig_name: str = "crane1") -> tuple[
             ["--zenoh-listen", f"tcp/127.0.0.1:{rig_port}", *common])
 
 
-def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start_process, udp_bus_args, tmp_path, probe):
-    bus_args = udp_bus_args
+def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start_process, host_bus_args, tmp_path, probe):
+    bus_args = host_bus_args
     port = next(_ports)
     # the subscriber listens and both processes connect to it: connected before their first message
     ctl_z = rig_z = ["--zenoh-listen", "", "--zenoh-connect", f"tcp/127.0.0.1:{port}"]
@@ -122,8 +122,8 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
         assert (key, True) in live and (key, False) in live   # appeared and vanished
 
 
-def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, udp_bus_args, tmp_path, probe):
-    bus_args = udp_bus_args
+def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, host_bus_args, tmp_path, probe):
+    bus_args = host_bus_args
     cp, rp = next(_ports), next(_ports)
     ctl_z, rig_z = zenoh_args(cp, rp)
     cfg = tmp_path / "rt.toml"
@@ -152,8 +152,8 @@ def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, ud
     assert len(records(out)) > 0
 
 
-def test_zenoh_that_cannot_start_is_reported_and_the_run_goes_on(start_process, udp_bus_args, tmp_path):
-    bus_args = udp_bus_args
+def test_zenoh_that_cannot_start_is_reported_and_the_run_goes_on(start_process, host_bus_args, tmp_path):
+    bus_args = host_bus_args
     import socket
     cfg = tmp_path / "short.toml"
     cfg.write_text("[trajectory]\nduration = 6.0\n")

@@ -37,8 +37,8 @@ def raw_records(proc):
     return [json.loads(line) for line in proc.lines if line.startswith("{")]
 
 
-def test_watch_raw_started_before_and_after_the_controller(start_process, udp_bus_args, tmp_path):
-    bus_args = udp_bus_args
+def test_watch_raw_started_before_and_after_the_controller(start_process, host_bus_args, tmp_path):
+    bus_args = host_bus_args
     cp, rp = next(_ports), next(_ports)
     connect = f"tcp/127.0.0.1:{cp},tcp/127.0.0.1:{rp}"
     before = start_process("watch", "--raw", "--zenoh-connect", connect, "--duration", "60")

@@ -1,0 +1,267 @@
+"""`crane_local`: a python-can interface that only processes of this user on this host can reach.
+
+Why not udp_multicast: python-can binds its UDP socket to 0.0.0.0:<port>, so any datagram from the
+LAN reaches it (hop limit 0 only limits what this host *sends*), and one junk datagram makes
+`recv()` raise. This bus opens no network socket at all:
+
+- every bus instance listens on one Unix SOCK_SEQPACKET socket `<root>/<channel>/<pid>-<n>.sock`
+  and holds one connection to every other instance in that channel folder (message boundaries
+  kept, and no 10-datagram queue limit as Unix datagram sockets have);
+- `<root>` (``$HIL_LOCALBUS_DIR``, else ``$XDG_RUNTIME_DIR/crane-hil-bus``, else
+  ``/tmp/crane-hil-bus-<uid>``) and the channel folder are mode 0700 and owned by this user
+  (refused otherwise), so only this user's processes (and root) can send;
+- `send()` writes the frame to every connection, non-blocking
+  (a stopped peer cannot block the sender: the frame is counted in `tx_dropped` for that peer);
+- a socket never receives its own frames (SocketCAN's default), and a datagram that is not a
+  well-formed frame is counted in `rx_malformed` and skipped, never raised.
+
+Use it as any python-can interface: ``can.Bus(interface="crane_local", channel="crane")``,
+``python -m can.logger -i crane_local -c crane`` (registered as a ``can.interface`` entry point).
+"""
+from __future__ import annotations
+
+import itertools
+import os
+import re
+import select
+import socket
+import stat
+import struct
+import time
+
+import can
+
+DEFAULT_CHANNEL = "crane"
+_CHANNEL_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+# magic, version, flags, dlc, arbitration id, timestamp [s]; then `dlc` data bytes
+_HEAD = struct.Struct("<2sBBBId")
+_MAGIC, _VERSION = b"CL", 1
+_EXT, _RTR, _ERR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
+_instances = itertools.count()
+
+
+def bus_root() -> str:
+    d = os.environ.get("HIL_LOCALBUS_DIR")
+    if d:
+        return d
+    run = os.environ.get("XDG_RUNTIME_DIR")
+    if run and os.path.isdir(run):
+        return os.path.join(run, "crane-hil-bus")
+    return f"/tmp/crane-hil-bus-{os.getuid()}"
+
+
+def _private_dir(path: str) -> None:
+    """Create `path` mode 0700, or check that an existing one is ours and 0700 (else refuse)."""
+    try:
+        os.mkdir(path, 0o700)
+    except FileExistsError:
+        pass
+    st = os.lstat(path)
+    if not stat.S_ISDIR(st.st_mode):
+        raise can.CanInitializationError(f"crane_local: {path} exists and is not a directory")
+    if st.st_uid != os.getuid():
+        raise can.CanInitializationError(f"crane_local: {path} belongs to uid {st.st_uid}, not to this user "
+                                         f"({os.getuid()}): refusing a bus another user controls")
+    if st.st_mode & 0o077:
+        raise can.CanInitializationError(f"crane_local: {path} has mode {stat.S_IMODE(st.st_mode):04o}; "
+                                         "it must be 0700 so no other user can send on the bus")
+
+
+def pack(msg: can.Message) -> bytes:
+    flags = ((_EXT if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0)
+             | (_ERR if msg.is_error_frame else 0) | (_FD if msg.is_fd else 0)
+             | (_BRS if msg.bitrate_switch else 0) | (_ESI if msg.error_state_indicator else 0))
+    data = bytes(msg.data or b"")
+    return _HEAD.pack(_MAGIC, _VERSION, flags, len(data), msg.arbitration_id, msg.timestamp or time.time()) + data
+
+
+def unpack(buf: bytes, channel: str) -> can.Message | None:
+    """The frame in `buf`, or None if it is not a well-formed crane_local frame."""
+    if len(buf) < _HEAD.size:
+        return None
+    magic, version, flags, dlc, can_id, ts = _HEAD.unpack_from(buf)
+    data = buf[_HEAD.size:]
+    ext, fd = bool(flags & _EXT), bool(flags & _FD)
+    if (magic != _MAGIC or version != _VERSION or flags & ~0x3F or dlc != len(data)
+            or dlc > (64 if fd else 8) or can_id > (0x1FFFFFFF if ext else 0x7FF) or ts != ts):
+        return None
+    return can.Message(timestamp=ts, arbitration_id=can_id, is_extended_id=ext,
+                       is_remote_frame=bool(flags & _RTR), is_error_frame=bool(flags & _ERR), is_fd=fd,
+                       bitrate_switch=bool(flags & _BRS), error_state_indicator=bool(flags & _ESI),
+                       dlc=dlc, data=data, channel=channel, check=False)
+
+
+class LocalBus(can.BusABC):
+    """A CAN bus between this user's processes on this host (see the module docstring)."""
+
+    def __init__(self, channel: str | None = None, can_filters=None, receive_own_messages: bool = False,
+                 **kwargs) -> None:
+        channel = str(channel or DEFAULT_CHANNEL)
+        if not _CHANNEL_RE.match(channel):
+            raise can.CanInitializationError(f"crane_local: channel {channel!r}: use 1-64 of A-Z a-z 0-9 _ . -")
+        self.channel = channel
+        self.channel_info = f"crane_local:{channel}"
+        self.receive_own_messages = receive_own_messages
+        root = bus_root()
+        try:
+            _private_dir(root)
+            self.dir = os.path.join(root, channel)
+            _private_dir(self.dir)
+        except OSError as exc:
+            raise can.CanInitializationError(f"crane_local: cannot use bus folder {root}: {exc}") from exc
+        self.name = f"{os.getpid():010d}-{next(_instances):04d}.sock"
+        self.path = os.path.join(self.dir, self.name)
+        self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            self._listener.bind(self.path)
+            self._listener.listen(64)
+        except OSError as exc:
+            self._listener.close()
+            raise can.CanInitializationError(f"crane_local: cannot bind {self.path}: {exc}") from exc
+        self._listener.setblocking(False)
+        self._conns: dict[str, socket.socket] = {}   # peer name (or "in-<fd>" for accepted) -> connection
+        self._dir_mtime = -1
+        self._own: list[can.Message] = []
+        self.tx_frames = 0
+        self.tx_dropped = 0       # frame copies a peer could not take (its buffer full: it is stalled)
+        self.rx_malformed = 0     # datagrams that were not frames: skipped
+        self._closed = False
+        self._refresh_peers()
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    # -- peers: one SEQPACKET connection per pair (the later name connects to the earlier) --------
+    def _refresh_peers(self) -> None:
+        try:
+            mtime = os.stat(self.dir).st_mtime_ns
+        except OSError:
+            return
+        if mtime == self._dir_mtime:
+            return
+        self._dir_mtime = mtime
+        try:
+            names = sorted(n for n in os.listdir(self.dir) if n.endswith(".sock") and n < self.name)
+        except OSError:
+            return
+        for n in names:
+            if n in self._conns:
+                continue
+            c = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            try:
+                c.connect(os.path.join(self.dir, n))
+            except (ConnectionRefusedError, FileNotFoundError):
+                c.close()                 # a process that ended without unlinking its socket
+                try:
+                    os.unlink(os.path.join(self.dir, n))
+                except OSError:
+                    pass
+                continue
+            except OSError:
+                c.close()
+                self._dir_mtime = -1      # e.g. its backlog is full: try again next time
+                continue
+            c.setblocking(False)
+            self._grow_buffers(c)
+            self._conns[n] = c
+
+    @staticmethod
+    def _grow_buffers(c: socket.socket) -> None:
+        for opt in (socket.SO_SNDBUF, socket.SO_RCVBUF):
+            try:
+                c.setsockopt(socket.SOL_SOCKET, opt, 1 << 20)
+            except OSError:
+                pass
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                c, _ = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            c.setblocking(False)
+            self._grow_buffers(c)
+            self._conns[f"in-{c.fileno()}"] = c
+
+    def _drop(self, key: str) -> None:
+        c = self._conns.pop(key, None)
+        if c is not None:
+            c.close()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._closed:
+            raise can.CanOperationError("crane_local: bus is shut down")
+        buf = pack(msg)
+        self._refresh_peers()
+        self._accept()
+        for key, c in list(self._conns.items()):
+            try:
+                c.send(buf)
+            except (BlockingIOError, InterruptedError):
+                self.tx_dropped += 1
+            except OSError:               # the peer ended
+                self._drop(key)
+        self.tx_frames += 1
+        if self.receive_own_messages:
+            self._own.append(pack_copy(msg, self.channel))
+
+    def _recv_internal(self, timeout: float | None):
+        if self._own:
+            return self._own.pop(0), False
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self._refresh_peers()
+            for key, c in list(self._conns.items()):
+                try:
+                    buf = c.recv(4096)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError:
+                    self._drop(key)
+                    continue
+                if not buf:
+                    self._drop(key)       # orderly close by the peer
+                    continue
+                msg = unpack(buf, self.channel)
+                if msg is None:
+                    self.rx_malformed += 1
+                    continue
+                msg.timestamp = time.time()   # receive time, as SocketCAN reports it
+                msg.is_rx = True
+                return msg, False
+            wait = None if end is None else end - time.monotonic()
+            if wait is not None and wait <= 0:
+                return None, False
+            if wait is None or wait > 0.02:
+                wait = 0.02               # look for new peers in the folder now and then
+            try:
+                select.select([self._listener, *self._conns.values()], [], [], wait)
+            except (InterruptedError, ValueError, OSError):
+                pass
+            self._accept()
+
+    def fileno(self) -> int:
+        return -1   # several sockets: python-can's Notifier polls with recv(timeout) instead
+
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        super().shutdown()
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+        for key in list(self._conns):
+            self._drop(key)
+        self._listener.close()
+
+    @staticmethod
+    def _detect_available_configs():
+        return [{"interface": "crane_local", "channel": DEFAULT_CHANNEL}]
+
+
+def pack_copy(msg: can.Message, channel: str) -> can.Message:
+    out = unpack(pack(msg), channel)
+    out.is_rx = False
+    return out
