@@ -8,7 +8,7 @@ Another device map (a user's DBC, a CiA 402 drive) replaces this module, not the
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
 
 import can
 
@@ -32,11 +32,32 @@ class _Sampled:
 
 
 class Encoder(_Sampled):
-    def __init__(self, counts_per_rev: int = 16384, gear_ratio: float = 50.0, linkage: Linkage = Linkage()):
+    """The crank encoder. `frame_period` [s] is the rig's ENCODER period (the counter advances one per
+    frame); with `max_speed` [m/s] each frame is checked against what the trolley can do in that time."""
+
+    def __init__(self, counts_per_rev: int = 16384, gear_ratio: float = 50.0, linkage: Linkage = Linkage(),
+                 frame_period: float = 0.001, max_speed: float = math.inf):
         super().__init__()
         self.rad_per_count = 2 * math.pi / (counts_per_rev * gear_ratio)
         self.linkage = linkage
+        self.frame_period, self.max_speed = frame_period, max_speed
         self.last: EncoderFrame | None = None
+        self.implausible: str | None = None      # the first implausible jump seen, for the supervisor
+
+    def on_frame(self, f: EncoderFrame, now: float) -> None:
+        prev = self.last
+        super().on_frame(f, now)
+        if prev is None or self.implausible is not None or math.isinf(self.max_speed):
+            return
+        frames = (f.counter - prev.counter) & 0xFF or 1
+        x0 = self.linkage.position(prev.position_counts * self.rad_per_count)
+        dx = abs(self.trolley_position - x0)
+        # two counts of slack: quantisation at either end
+        allowed = self.max_speed * frames * self.frame_period + 2 * self.rad_per_count * self.linkage.l1 * 2
+        if dx > allowed:
+            self.implausible = (f"ENCODER jump of {dx * 1e3:.1f} mm in {frames} frame(s) "
+                                f"({dx / (frames * self.frame_period):.2f} m/s; the trolley cannot exceed "
+                                f"{self.max_speed:g} m/s): a spoofed or corrupted sample")
 
     @property
     def counts(self) -> int:
@@ -52,9 +73,25 @@ class Encoder(_Sampled):
 
 
 class PsdCamera(_Sampled):
-    def __init__(self) -> None:
+    """The PSD camera. `frame_period` [s]: its frame period; `max_rate` [rad/s]: the fastest sway rate
+    the pendulum can have; a larger step between two frames is flagged in `implausible`."""
+
+    def __init__(self, frame_period: float = 0.001, max_rate: float = math.inf) -> None:
         super().__init__()
+        self.frame_period, self.max_rate = frame_period, max_rate
         self.last: PsdFrame | None = None
+        self.implausible: str | None = None
+
+    def on_frame(self, f: PsdFrame, now: float) -> None:
+        prev = self.last
+        super().on_frame(f, now)
+        if prev is None or self.implausible is not None or math.isinf(self.max_rate):
+            return
+        frames = (f.counter - prev.counter) & 0xFF or 1
+        step = abs(f.sway_angle - prev.sway_angle)
+        if step > self.max_rate * frames * self.frame_period + 1e-5:
+            self.implausible = (f"PSD_ANGLE jump of {math.degrees(step):.3f} deg in {frames} frame(s) "
+                                f"(limit {math.degrees(self.max_rate):g} deg/s): a spoofed or corrupted sample")
 
     @property
     def sway_angle(self) -> float:
@@ -94,24 +131,43 @@ class MotorDrive(_Sampled):
 
 
 class RigLink:
-    def __init__(self, bus: can.BusABC, protocol: ProtocolConfig = ProtocolConfig(), encoder: Encoder | None = None):
+    def __init__(self, bus: can.BusABC, protocol: ProtocolConfig = ProtocolConfig(), encoder: Encoder | None = None,
+                 psd: PsdCamera | None = None):
         self.bus = bus
+        self.protocol = protocol
         self.codec = Codec(protocol, role="controller")
         self.encoder = encoder or Encoder()
-        self.psd = PsdCamera()
+        self.psd = psd or PsdCamera()
         self.drive = MotorDrive(self)
         self.send_errors = 0
+        self.recv_errors = 0
+        self.last_recv_error: str | None = None
+        self.foreign_drive_cmds = 0             # DRIVE_CMD frames on the bus this node did not send
         self.rejections: list[Rejection] = []   # the most recent few, for messages
 
     def send(self, can_id: int, data: bytes) -> bool:
         try:
             self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
             return True
-        except can.CanError:
+        except (can.CanError, OSError, ValueError):
             self.send_errors += 1
             return False
 
+    def recv(self, timeout: float) -> can.Message | None:
+        """One frame or None. A receive error (a datagram the interface cannot unpack, a bus fault) is
+        counted in `recv_errors`, never raised: the supervisor's silence checks see a dead bus."""
+        try:
+            return self.bus.recv(timeout)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.recv_errors += 1
+            self.last_recv_error = f"{type(exc).__name__}: {exc}"
+            if timeout:
+                time.sleep(min(timeout, 0.01))
+            return None
+
     def handle(self, msg: can.Message, now: float):
+        if msg.arbitration_id == self.protocol.drive_cmd_id and not msg.is_extended_id:
+            self.foreign_drive_cmds += 1        # own frames never come back (TappedBus drops echoes)
         f = self.codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame)
         if isinstance(f, EncoderFrame):
             self.encoder.on_frame(f, now)
@@ -128,7 +184,7 @@ class RigLink:
         """Drain what has arrived (waiting up to `timeout` for the first frame); returns frames handled."""
         n = 0
         while n < max_frames:
-            msg = self.bus.recv(timeout if n == 0 else 0.0)
+            msg = self.recv(timeout if n == 0 else 0.0)
             if msg is None:
                 break
             self.handle(msg, now)

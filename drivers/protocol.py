@@ -84,6 +84,7 @@ class FaultCode(enum.IntEnum):
     WATCHDOG = 1          # no valid DRIVE_CMD for watchdog_ms while enabled
     INJECTED = 2          # fault injected by the operator or a test (hil rig --inject-fault-at)
     TRAVEL_END_STOP = 3   # the trolley hit an end stop while enabled
+    COUNTER_CONFLICT = 4  # while enabled, a DRIVE_CMD repeated or jumped the rolling counter: a second sender
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +125,7 @@ class Reason(str, enum.Enum):
     STALE_COUNTER = "stale_counter"
     OUT_OF_RANGE = "out_of_range"
     WRONG_FORMAT = "wrong_format"   # extended id, remote or error frame on a protocol id
+    OUT_OF_SEQUENCE = "out_of_sequence"  # counter jumped back or far ahead: a replay, a second sender, a restart
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,6 +172,8 @@ class LinkStats:
     accepted: int = 0
     lost: int = 0
     ignored: int = 0                                   # frames with ids that are not ours
+    resyncs: int = 0                                   # counter sequences restarted (MAX_GAP rule)
+    stops_out_of_turn: int = 0                         # stop commands honoured despite a stale/out-of-sequence counter
     rejected: dict[str, int] = field(default_factory=lambda: {r.value: 0 for r in Reason})
 
     @property
@@ -177,8 +181,24 @@ class LinkStats:
         return sum(self.rejected.values())
 
 
+# A counter step above this is not frame loss but a replay, a second sender or a restarted node.
+MAX_GAP = 32
+RESYNC_AFTER = 3   # consecutive in-sequence frames of a new sequence before it is followed
+
+
+def is_stop(cmd: "DriveCmd") -> bool:
+    """QUICK_STOP or a command without ENABLE: honoured whatever its counter (only its CRC must hold)."""
+    return bool(cmd.flags & DriveFlags.QUICK_STOP) or not cmd.flags & DriveFlags.ENABLE
+
+
 class Codec:
-    """Encoder/decoder for one node: a transmit counter and a receive tracker per identifier."""
+    """Encoder/decoder for one node: a transmit counter and a receive tracker per identifier.
+
+    Receive rule per identifier: counter step 1..MAX_GAP accepted (step - 1 frames counted lost);
+    step 0 rejected STALE_COUNTER; a larger step rejected OUT_OF_SEQUENCE, until RESYNC_AFTER
+    frames in a row continue the new sequence (a restarted node), which is then followed
+    (stats.resyncs). A DRIVE_CMD that stops the drive is accepted whatever its counter.
+    """
 
     def __init__(self, cfg: ProtocolConfig = ProtocolConfig(), role: str | None = None):
         """role "rig" decodes only DRIVE_CMD, "controller" only the rig's frames (a node's own frames,
@@ -186,6 +206,7 @@ class Codec:
         self.cfg = cfg
         self._tx = {}
         self._rx_last: dict[int, int] = {}
+        self._new_seq: dict[int, tuple[int, int]] = {}   # id -> (last counter, run length) of a new sequence
         self.stats = LinkStats()
         self._decoders = {cfg.drive_cmd_id: self._dec_drive, cfg.encoder_id: self._dec_encoder,
                           cfg.psd_angle_id: self._dec_psd, cfg.rig_status_id: self._dec_status}
@@ -234,14 +255,27 @@ class Codec:
         if frame_crc(can_id, data[:7]) != data[7]:
             return self._reject(can_id, Reason.BAD_CRC, f"crc 0x{data[7]:02x}")
         counter = data[6]
-        last = self._rx_last.get(can_id)
-        if last is not None and counter == last:
-            return self._reject(can_id, Reason.STALE_COUNTER, f"counter {counter} repeated")
         frame = dec(data, counter)
         if isinstance(frame, Rejection):
             return frame
-        if last is not None:
-            self.stats.lost += ((counter - last) & 0xFF) - 1
+        last = self._rx_last.get(can_id)
+        step = None if last is None else (counter - last) & 0xFF
+        if step is not None and not 1 <= step <= MAX_GAP:
+            if type(frame) is DriveCmd and is_stop(frame):
+                self.stats.stops_out_of_turn += 1      # a stop always wins
+            elif step == 0:
+                return self._reject(can_id, Reason.STALE_COUNTER, f"counter {counter} repeated")
+            else:
+                prev = self._new_seq.get(can_id)
+                run = prev[1] + 1 if prev is not None and (counter - prev[0]) & 0xFF == 1 else 1
+                self._new_seq[can_id] = (counter, run)
+                if run < RESYNC_AFTER:
+                    return self._reject(can_id, Reason.OUT_OF_SEQUENCE, f"counter {counter} after {last}")
+                self.stats.resyncs += 1
+            step = 1
+        self._new_seq.pop(can_id, None)
+        if step is not None:
+            self.stats.lost += step - 1
         self._rx_last[can_id] = counter
         self.stats.accepted += 1
         return frame

@@ -30,12 +30,21 @@ class SafetyConfig:
     position_min: float = 0.15            # soft limits on trolley_position [m]
     position_max: float = 1.45
     sway_limit_deg: float = 20.0          # |sway_angle| beyond this [deg]
+    # Plausibility (a sample the plant cannot produce is spoofed or corrupt): 5x the LSPB's v_max, and
+    # ~4x the fastest swing within the sway limit (20 deg at omega = sqrt(g/l) ~ 4 rad/s: 80 deg/s).
+    max_trolley_speed: float = 2.0        # [m/s] between two ENCODER frames
+    max_sway_rate_deg_s: float = 300.0    # [deg/s] between two PSD_ANGLE frames
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            require(isinstance(v, (int, float)) and math.isfinite(v), f"safety.{f.name}", v,
+                    "must be a finite number")
         require(self.sensor_timeout_periods >= 1.0, "safety.sensor_timeout_periods", self.sensor_timeout_periods,
                 "must be >= 1 control period")
-        for name in ("lockstep_timeout_s", "first_contact_timeout_s", "enable_timeout_s"):
-            require(getattr(self, name) > 0, f"safety.{name}", getattr(self, name), "must be > 0 s")
+        for name in ("lockstep_timeout_s", "first_contact_timeout_s", "enable_timeout_s",
+                     "max_trolley_speed", "max_sway_rate_deg_s"):
+            require(getattr(self, name) > 0, f"safety.{name}", getattr(self, name), "must be > 0")
         require(self.position_min < self.position_max, "safety.position_min/position_max",
                 (self.position_min, self.position_max), "position_min must be below position_max")
         require(0 < self.sway_limit_deg <= 90, "safety.sway_limit_deg", self.sway_limit_deg, "must be in (0, 90] deg")
@@ -129,6 +138,11 @@ class ExperimentConfig:
                     f"outside the linkage's reachable range ({lk.x_min:.3f}, {lk.x_max:.3f}) m")
             require(rig.travel_min <= x <= rig.travel_max, name, round(x, 6),
                     f"outside the rig's travel [{rig.travel_min}, {rig.travel_max}] m")
+        sf = self.safety
+        require(max(rig.travel_min, lk.x_min) <= sf.position_min and sf.position_max <= min(rig.travel_max, lk.x_max),
+                "safety.position_min/position_max", (sf.position_min, sf.position_max),
+                f"soft limits must lie within the rig's end stops [{rig.travel_min}, {rig.travel_max}] m "
+                f"and the linkage's range ({lk.x_min:.3f}, {lk.x_max:.3f}) m")
         require(abs(tr.start_position - rig.initial_position) < 1e-3, "trajectory.start_position",
                 tr.start_position, f"must equal rig.initial_position = {rig.initial_position} m")
         require(self.encoder.counts_per_rev == self.controller.nominal.counts_per_rev
@@ -195,6 +209,10 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
             data = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {str(p)!r}: not valid TOML: {exc}") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"config file {str(p)!r}: not a text file ({exc.reason} at byte {exc.start})") from None
+        except OSError as exc:
+            raise ConfigError(f"config file {str(p)!r}: cannot be read ({exc.strerror})") from None
     data = _merge(data, overrides or {})
     scenario = data.get("scenario", ExperimentConfig.scenario)
     if not isinstance(scenario, str):

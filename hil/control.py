@@ -13,7 +13,9 @@ The controller object is the same one the offline simulator runs.
 from __future__ import annotations
 
 import math
+import sys
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,9 +23,10 @@ import numpy as np
 
 from controller.base import Measurement
 from controller.cases import make_controller
+from controller.linkage import Linkage
 from controller.trajectory import Trajectory
-from drivers.devices import Encoder, RigLink
-from drivers.protocol import DriveFlags, EncoderFrame, FaultCode, PsdStatus, RigState
+from drivers.devices import Encoder, PsdCamera, RigLink
+from drivers.protocol import DriveFlags, EncoderFrame, FaultCode, PsdStatus, Reason, RigState
 from hil.config import ExperimentConfig
 from hil.realtime import wait_until
 from hil.simulate import COLUMNS
@@ -59,8 +62,12 @@ class ControlProcess:
 
     def __init__(self, exp: ExperimentConfig, run: ControlRunConfig, link: RigLink, observer=None):
         self.exp, self.run_cfg, self.link = exp, run, link
-        n = exp.controller.nominal
-        link.encoder = Encoder(n.counts_per_rev, n.gear_ratio, link.encoder.linkage)
+        n, s = exp.controller.nominal, exp.safety
+        # the configured linkage (soft limits are in metres), and the frame periods the plausibility
+        # checks need: in lockstep the rig sends one ENCODER per control period
+        enc_period = exp.dt if run.lockstep else 1.0 / exp.encoder.rate_hz
+        link.encoder = Encoder(n.counts_per_rev, n.gear_ratio, Linkage(n.l1, n.l2), enc_period, s.max_trolley_speed)
+        link.psd = PsdCamera(1.0 / exp.psd.rate_hz, math.radians(s.max_sway_rate_deg_s))
         self.ctrl = make_controller(run.case, exp.controller)
         self.traj = Trajectory(exp.trajectory, n)
         self.observer = observer
@@ -68,6 +75,7 @@ class ControlProcess:
         self.sensor_timeout = exp.safety.sensor_timeout_periods * self.period
         self.sway_limit = math.radians(exp.safety.sway_limit_deg)   # [rad], checked every cycle
         self.stop_signal: str | None = None         # set from a signal handler
+        self.recording_error: str | None = None     # set by the CSV writer thread when a write fails
         self.state = "DISABLED"
         self.events: list[dict] = []
         n_rows = exp.n_steps + 1
@@ -109,9 +117,9 @@ class ControlProcess:
         return f
 
     def _drain(self, now: float) -> None:
-        bus = self.link.bus
+        link = self.link
         for _ in range(self.run_cfg.max_frames_per_cycle):
-            msg = bus.recv(0.0)
+            msg = link.recv(0.0)
             if msg is None:
                 return
             self._take(msg, now)
@@ -128,6 +136,8 @@ class ControlProcess:
         link, s = self.link, self.exp.safety
         if self.stop_signal:
             raise StopRun(f"stopped by {self.stop_signal}")
+        if self.recording_error:
+            raise StopRun(f"recording failed: {self.recording_error}")
         if not self.run_cfg.lockstep:
             for name, dev in (("encoder", link.encoder), ("PSD camera", link.psd)):
                 age = dev.age(now)
@@ -146,8 +156,24 @@ class ControlProcess:
             raise StopRun(f"rig reports FAULT ({code})")
         if running and self.k >= 0 and not drive.enabled:
             raise StopRun("rig reports the drive disabled during the run")
+        if link.foreign_drive_cmds:
+            raise StopRun(f"a second sender on DRIVE_CMD 0x{self.exp.protocol.drive_cmd_id:03x}: "
+                          f"{link.foreign_drive_cmds} frame(s) this controller did not send "
+                          "(another controller or a spoofer on the bus)")
+        rej = link.codec.stats.rejected
+        if rej[Reason.STALE_COUNTER.value] or rej[Reason.OUT_OF_SEQUENCE.value]:
+            last = next((r for r in reversed(link.rejections)
+                         if r.reason in (Reason.STALE_COUNTER, Reason.OUT_OF_SEQUENCE)), None)
+            what = f"0x{last.can_id:03x} {last.detail}" if last else "a rig frame"
+            raise StopRun(f"rig frame out of sequence ({what}): a replayed frame, a second sender "
+                          "or a rig that restarted")
+        for dev in (link.encoder, link.psd):
+            if dev.implausible:
+                raise StopRun(dev.implausible)
         if link.psd.last.status & PsdStatus.OUT_OF_RANGE:
             raise StopRun("PSD camera reports the light spot out of range")
+        if not link.psd.valid:
+            raise StopRun("PSD camera reports its sway_angle not VALID")
         x = link.encoder.trolley_position
         if not s.position_min <= x <= s.position_max:
             raise StopRun(f"trolley_position {x:.4f} m outside the soft limits [{s.position_min}, {s.position_max}] m")
@@ -183,14 +209,37 @@ class ControlProcess:
                 missing = [n for n, d in (("ENCODER", link.encoder), ("PSD_ANGLE", link.psd)) if d.last is None]
                 raise StopRun(f"no {' and '.join(missing)} frames from the rig within "
                               f"{self.exp.safety.first_contact_timeout_s} s (is `hil rig` running on this bus?)")
-            msg = link.bus.recv(0.05)
+            msg = link.recv(0.05)
             if msg is not None:
                 self._take(msg, time.monotonic())
         if link.drive.fault:
             if not self.run_cfg.fault_reset:
                 raise StopRun("rig is in FAULT before the run; clear it with `hil control --fault-reset`")
-            self._event("fault_reset", "FAULT_RESET sent")
-            self._command(0.0, FAULT_RESET, -1)
+            self._fault_reset()
+
+    def _fault_reset(self) -> None:
+        """FAULT_RESET until an ENCODER frame that echoes it shows the fault cleared (every 20 ms, up to
+        enable_timeout_s); the RIG_STATUS seen before the reset is forgotten, it is stale now."""
+        link = self.link
+        timeout = self.exp.safety.enable_timeout_s
+        end = time.monotonic() + timeout
+        while True:
+            counter = self._command(0.0, FAULT_RESET, -1)
+            link.drive.status = None
+            self._event("fault_reset", f"FAULT_RESET sent (counter {counter})")
+            resend = time.monotonic() + 0.02
+            while time.monotonic() < resend:
+                if self.stop_signal:
+                    raise StopRun(f"stopped by {self.stop_signal}")
+                msg = link.recv(0.005)
+                if msg is not None:
+                    self._take(msg, time.monotonic())
+                if self._last_echo == counter:
+                    if not link.drive.fault:
+                        return
+                    break
+            if time.monotonic() > end:
+                raise StopRun(f"rig still in FAULT {timeout} s after FAULT_RESET")
 
     def _wait_echo(self, counter: int) -> None:
         link = self.link
@@ -202,7 +251,7 @@ class ControlProcess:
             if now > end:
                 raise StopRun(f"encoder silent: no ENCODER echo of DRIVE_CMD {counter} "
                               f"within {self.exp.safety.lockstep_timeout_s} s")
-            msg = link.bus.recv(min(0.05, end - now))
+            msg = link.recv(min(0.05, end - now))
             if msg is None:
                 continue
             f = self._take(msg, time.monotonic())
@@ -240,7 +289,8 @@ class ControlProcess:
                 break
             if now > enable_end:
                 raise StopRun(f"drive not ENABLED {self.exp.safety.enable_timeout_s} s after the ENABLE command")
-            self._command(0.0, ENABLE, -1)
+            # one disabled command first: the drive enables on an edge only (virtual_rig/drive.py)
+            self._command(0.0, ENABLE if j else 0, -1)
             j += 1
         self._set_state("RUNNING")
         base = base + (j + 1) * period
@@ -273,6 +323,11 @@ class ControlProcess:
         except StopRun as stop:
             reason = stop.reason
             self._event("safety_stop", reason)
+            self._set_state("STOPPED")
+        except Exception as exc:      # a defect, not a safety stop: still disable and record everything
+            traceback.print_exc(file=sys.stderr)
+            reason = f"internal error: {type(exc).__name__}: {exc}"
+            self._event("internal_error", reason)
             self._set_state("STOPPED")
         finally:
             self._disable()

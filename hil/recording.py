@@ -6,6 +6,8 @@ read it), written off the control cycle.
 """
 from __future__ import annotations
 
+import csv
+import threading
 import time
 from pathlib import Path
 
@@ -35,24 +37,124 @@ class BusLog:
 
 
 class TappedBus:
-    """The bus as the drivers see it, with every frame also offered to `log` (send and receive)."""
+    """The bus as the drivers see it, with every frame also offered to `log`, once each.
+
+    Sent frames are logged with the time taken just before `send()`; a frame the interface loops back
+    to its sender (udp_multicast does) is recognised by its identifier and bytes, dropped, and never
+    logged twice. Timestamps in the log never go backwards (a receive timestamp from the interface
+    that is older than the last logged frame is raised to it), so `can.player` replays it in order.
+    """
 
     def __init__(self, bus: can.BusABC, log: BusLog | None):
         self._bus = bus
         self._log = log
+        self._sent: dict[tuple[int, bytes], int] = {}   # frames sent whose loop-back may still come
+        self._t_last = 0.0
+        self.own_echoes = 0
+
+    def _stamp(self, t: float) -> float:
+        if t < self._t_last:
+            t = self._t_last
+        self._t_last = t
+        return t
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        msg.timestamp = self._stamp(time.time())
+        msg.is_rx = False
         self._bus.send(msg, timeout)
+        key = (msg.arbitration_id, bytes(msg.data))
+        if len(self._sent) > 1024:            # an interface that does not loop back: forget old ones
+            self._sent.clear()
+        self._sent[key] = self._sent.get(key, 0) + 1
         if self._log is not None:
-            msg.timestamp = time.time()
-            msg.is_rx = False
             self._log.offer(msg)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        msg = self._bus.recv(timeout)
-        if msg is not None and self._log is not None:
-            self._log.offer(msg)
-        return msg
+        while True:
+            msg = self._bus.recv(timeout)
+            if msg is None:
+                return None
+            key = (msg.arbitration_id, bytes(msg.data))
+            n = self._sent.get(key)
+            if n:
+                if n == 1:
+                    del self._sent[key]
+                else:
+                    self._sent[key] = n - 1
+                self.own_echoes += 1
+                timeout = 0.0
+                continue
+            if self._log is not None:
+                msg.timestamp = self._stamp(msg.timestamp or time.time())
+                self._log.offer(msg)
+            return msg
 
     def shutdown(self) -> None:
         self._bus.shutdown()
+
+
+class CsvStream:
+    """timeseries.csv and timing.csv written while the run goes, from their own thread.
+
+    Every `period` s the rows completed since the last write are appended and flushed (a kill -9
+    loses at most that much). Timing rows trail by `timing_lag` cycles, because a cycle's
+    DRIVE_CMD->ENCODER latency is filled in when the echo arrives. A failed write sets
+    `proc.recording_error`, which the safety supervisor turns into a safe stop.
+    """
+
+    def __init__(self, run_dir: Path, proc, columns, timing_columns, period: float = 0.25, timing_lag: int = 50):
+        self.proc, self.period, self.lag = proc, period, timing_lag
+        self._files = []
+        self._written = [0, 0]
+        self.error: str | None = None
+        for name, cols in (("timeseries.csv", columns), ("timing.csv", timing_columns)):
+            f = open(Path(run_dir) / name, "w", newline="")
+            csv.writer(f).writerow(cols)
+            f.flush()
+            self._files.append(f)
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="csv", daemon=True)
+        self._thread.start()
+
+    def _write(self, final: bool) -> None:
+        done = self.proc.cycles                       # rows 0..done-1 are complete
+        for j, (f, arr) in enumerate(zip(self._files, (self.proc.rows, self.proc.timing))):
+            end = done if final or j == 0 else max(0, done - self.lag)
+            start = self._written[j]
+            if end <= start:
+                continue
+            csv.writer(f).writerows(arr[start:end].tolist())
+            f.flush()
+            self._written[j] = end
+
+    def _run(self) -> None:
+        from hil.realtime import background_thread
+        background_thread()
+        while not self._done.wait(self.period):
+            try:
+                self._write(final=False)
+            except (OSError, ValueError) as exc:
+                self._fail(exc)
+                return
+
+    def _fail(self, exc: Exception) -> None:
+        self.error = f"{type(exc).__name__}: {exc}"
+        self.proc.recording_error = f"writing the CSVs: {self.error}"
+
+    def close(self) -> dict:
+        """Write what is left and close; returns {"rows": ..., "complete": ..., "error": ...}."""
+        self._done.set()
+        self._thread.join(10)
+        if self.error is None:
+            try:
+                self._write(final=True)
+            except (OSError, ValueError) as exc:
+                self._fail(exc)
+        for f in self._files:
+            try:
+                f.close()
+            except OSError as exc:
+                if self.error is None:
+                    self._fail(exc)
+        return {"rows": self._written[0], "timing_rows": self._written[1],
+                "complete": self.error is None and self._written[0] == self.proc.cycles, "error": self.error}

@@ -4,11 +4,16 @@ signals, the progress display, and the run folder written at the end (complete u
 Run folder: bus.log (candump, every frame sent and received), timeseries.csv (COLUMNS),
 timing.csv (per-cycle wake-up jitter, compute time, DRIVE_CMD->ENCODER latency), config.toml,
 result.json (result, timing figures, frame statistics, events, Table II metrics).
+
+The CSVs are streamed while the run goes (hil/recording.py CsvStream: a kill -9 loses at most the
+last quarter second); a folder that cannot be written, or a disk without room for the run, is
+refused before the drive is touched, and a write that fails mid-run stops the run safely.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -17,20 +22,63 @@ from pathlib import Path
 
 import can
 
+from controller.errors import ConfigError
 from drivers.devices import RigLink
 from hil.config import ExperimentConfig, to_dict, to_toml
 from hil.control import ControlProcess, ControlRunConfig
 from hil.realtime import apply_realtime, background_thread, restore_realtime
-from hil.recording import BusLog, TappedBus
-from hil.report import write_csv
-from hil.simulate import metrics_of
+from hil.control import TIMING_COLUMNS
+from hil.recording import BusLog, CsvStream, TappedBus
+from hil.simulate import COLUMNS, metrics_of
 from hil.telemetry import Telemetry
 
-EXIT_OK, EXIT_STOPPED = 0, 3
+EXIT_OK, EXIT_INTERNAL, EXIT_STOPPED = 0, 1, 3
+BYTES_PER_CYCLE = 1200    # timeseries + timing rows and ~4 candump lines, with a margin
 
 
 def default_run_dir(case: int, root: Path = Path("runs")) -> Path:
     return root / f"{time.strftime('%Y%m%d-%H%M%S')}-case{case}"
+
+
+def make_run_dir(run_dir: Path, unique: bool, force: bool = False) -> Path:
+    """Create the run folder. `unique` (a default name): add -2, -3, ... rather than share a folder.
+    An existing non-empty folder given by the user is refused unless `force`."""
+    run_dir = Path(run_dir)
+    if unique:
+        base, n = run_dir, 1
+        while True:
+            try:
+                run_dir.mkdir(parents=True)
+                return run_dir
+            except FileExistsError:
+                n += 1
+                run_dir = base.with_name(f"{base.name}-{n}")
+            except OSError as exc:
+                raise ConfigError(f"run folder {run_dir}: cannot create it ({exc})") from None
+    try:
+        if run_dir.exists() and any(run_dir.iterdir()) and not force:
+            raise ConfigError(f"--run-dir {run_dir}: the folder exists and is not empty; "
+                              "choose another or pass --force to overwrite it")
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"run folder {run_dir}: cannot create it ({exc})") from None
+    return run_dir
+
+
+def check_room(run_dir: Path, cycles: int) -> None:
+    """Refuse a folder that cannot be written or a disk without room for the whole recording."""
+    need = cycles * BYTES_PER_CYCLE
+    try:
+        probe = run_dir / ".write-test"
+        probe.write_bytes(b"x")
+        probe.unlink()
+        st = os.statvfs(run_dir)
+    except OSError as exc:
+        raise ConfigError(f"run folder {run_dir}: not writable ({exc})") from None
+    free = st.f_bavail * st.f_frsize
+    if free < need:
+        raise ConfigError(f"run folder {run_dir}: {free / 1e6:.1f} MB free, the recording needs about "
+                          f"{need / 1e6:.1f} MB")
 
 
 class Progress(threading.Thread):
@@ -81,16 +129,24 @@ class TelemetryObserver:
 
 def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, run_dir: Path,
                 out=print, progress: bool = True, channel: str = "can0") -> int:
-    """Run one experiment on `bus`; always writes `run_dir`; returns the process exit code."""
+    """Run one experiment on `bus`; always writes `run_dir` (created by the caller, or here);
+    returns the process exit code."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.toml").write_text(to_toml(exp))
+    check_room(run_dir, exp.n_steps + 1)
+    try:
+        (run_dir / "config.toml").write_text(to_toml(exp))
+    except OSError as exc:
+        raise ConfigError(f"run folder {run_dir}: cannot write config.toml ({exc})") from None
     log = BusLog(run_dir / "bus.log", channel=channel)
     link = RigLink(TappedBus(bus, log), exp.protocol)
     proc_ref: list = []
     tel = observer = None
     if exp.telemetry.enabled:
         def status() -> dict:
+            if not proc_ref:       # the queryable can be asked before the loop exists
+                return {"state": "STARTING", "case": run.case, "lockstep": run.lockstep, "cycle": -1,
+                        "time": None, "run_dir": str(run_dir)}
             p = proc_ref[0]
             return {"state": p.state, "case": run.case, "lockstep": run.lockstep, "cycle": p.k,
                     "time": p.k * p.period if p.k >= 0 else None, "run_dir": str(run_dir), "config": to_dict(exp)}
@@ -101,6 +157,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         observer = TelemetryObserver(tel, proc_ref, round(exp.telemetry.timing_period_s * exp.control_rate_hz))
     proc = ControlProcess(exp, run, link, observer=observer)
     proc_ref.append(proc)
+    csvs = CsvStream(run_dir, proc, COLUMNS, TIMING_COLUMNS)
 
     def on_signal(signum, frame):
         proc.stop_signal = signal.Signals(signum).name
@@ -129,8 +186,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
             signal.signal(s, h)
     complete = reason == "completed"
     data = proc.data()
-    write_csv(run_dir / "timeseries.csv", data)
-    write_csv(run_dir / "timing.csv", proc.timing_data())
+    csv_stats = csvs.close()
     recording = log.close()
     telemetry = tel.close() if tel is not None else {"active": False, "error": "disabled (telemetry.enabled = false)"}
     st = link.codec.stats
@@ -141,13 +197,24 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         "expected_cycles": exp.n_steps + 1, "timing": timing,
         "frames_accepted": st.accepted, "frames_rejected": dict(st.rejected), "frames_lost": st.lost,
         "frames_ignored": st.ignored, "send_errors": link.send_errors, "saturated_cycles": proc.saturated,
-        "bus_log": recording, "telemetry": telemetry, "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
+        "recv_errors": link.recv_errors, "last_recv_error": link.last_recv_error,
+        "foreign_drive_cmds": link.foreign_drive_cmds, "frames_resynced": st.resyncs,
+        "csv": csv_stats, "bus_log": recording, "telemetry": telemetry, "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
         "events": proc.events,
     }
     if complete:
         result["metrics"] = metrics_of(exp, data).as_dict()
-    (run_dir / "result.json").write_text(json.dumps(result, indent=2))
+    text = json.dumps(result, indent=2)
+    try:
+        tmp = run_dir / "result.json.tmp"
+        tmp.write_text(text)
+        os.replace(tmp, run_dir / "result.json")       # never a half-written result.json
+    except OSError as exc:
+        print(f"error: could not write {run_dir / 'result.json'} ({exc}); the result was:\n{text}",
+              file=sys.stderr, flush=True)
     out("control result " + json.dumps({k: result[k] for k in result if k not in ("events", "realtime")}))
     if proc.stop_signal:
         return 128 + int(signal.Signals[proc.stop_signal])   # the shell's convention: 130 SIGINT, 143 SIGTERM
+    if reason.startswith("internal error"):
+        return EXIT_INTERNAL
     return EXIT_OK if complete else EXIT_STOPPED

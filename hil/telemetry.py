@@ -73,6 +73,7 @@ class Telemetry:
         self.messages = 0
         self.rows = 0
         self.put_errors = 0
+        self.close_timed_out = False
         self._last_status = 0.0
         self._warn = warn or (lambda s: print(f"warning: {s}", file=sys.stderr, flush=True))
         self._child = self._start(cfg, process, listen, status_key, start_timeout_s)
@@ -165,14 +166,20 @@ class Telemetry:
         self.messages += n_msgs
         self.rows += n_rows
 
-    def close(self) -> dict:
-        self.worker.close()
+    def close(self, timeout: float = 3.0) -> dict:
+        """Flush and stop, bounded: a publisher that does not take what is queued within `timeout` s
+        (a frozen subscriber, a stopped process) is killed, so the run's exit never waits on it."""
+        finished = self.worker.close(timeout)
         child, self._child = self._child, None
+        if child is not None and not finished:
+            self.close_timed_out = True
+            child.kill()                      # unblocks the worker's pipe write
+            self.worker.close(timeout)
         if child is not None:
             try:
                 child.stdin.close()           # the publisher withdraws its token and ends
-                child.wait(10)
-            except (OSError, subprocess.TimeoutExpired):
+                child.wait(timeout)
+            except (OSError, ValueError, subprocess.TimeoutExpired):
                 child.kill()
                 child.wait()
         return self.stats()
@@ -181,4 +188,5 @@ class Telemetry:
         w = self.worker.stats()
         return {"active": self.started, "error": self.error, "messages": self.messages,
                 "rows_published": self.rows, "dropped": w["dropped"], "put_errors": self.put_errors,
-                "worker_errors": w["errors"], "worker_last_error": w["last_error"]}
+                "worker_errors": w["errors"], "worker_last_error": w["last_error"],
+                "close_timed_out": self.close_timed_out}

@@ -5,11 +5,12 @@ State machine (CiA 402 in spirit, reduced to protocol v1's four states):
 | from      | event                                        | to        | note                         |
 |-----------|----------------------------------------------|-----------|------------------------------|
 | BOOT      | start-up done                                | DISABLED  |                              |
-| DISABLED  | DRIVE_CMD with ENABLE, without QUICK_STOP    | ENABLED   |                              |
+| DISABLED  | DRIVE_CMD with ENABLE, without QUICK_STOP    | ENABLED   | only if the previous valid DRIVE_CMD had no ENABLE (an enable edge, as CiA 402's shutdown -> enable): a drive that restarted mid-run is not re-enabled by a stream of ENABLEs |
 | ENABLED   | DRIVE_CMD without ENABLE                     | DISABLED  | current to zero              |
 | ENABLED   | DRIVE_CMD with QUICK_STOP                    | DISABLED  | current to zero at once      |
 | ENABLED   | no valid DRIVE_CMD for watchdog_ms           | FAULT     | WATCHDOG, latched            |
 | ENABLED   | trolley at an end stop                       | FAULT     | TRAVEL_END_STOP, latched     |
+| ENABLED   | DRIVE_CMD counter repeated / out of sequence | FAULT     | COUNTER_CONFLICT (a second sender), latched; a stop in it is honoured first |
 | any       | injected fault                               | FAULT     | INJECTED, latched            |
 | FAULT     | DRIVE_CMD with FAULT_RESET                   | DISABLED  | only way out of FAULT        |
 
@@ -52,6 +53,7 @@ class DriveModel:
         self.last_cmd_time: float | None = None
         self.echo = 0
         self.ever_enabled = False
+        self.armed = False           # the last valid DRIVE_CMD had no ENABLE: the next ENABLE may enable
 
     def on_command(self, current: float, flags: int, counter: int, now: float) -> None:
         """A valid DRIVE_CMD arrived at time `now` [s]."""
@@ -60,15 +62,21 @@ class DriveModel:
         if self.state == RigState.FAULT:
             if flags & DriveFlags.FAULT_RESET:
                 self.state, self.fault_code, self.watchdog_tripped = RigState.DISABLED, FaultCode.NONE, False
+                self.armed = not flags & DriveFlags.ENABLE
             self.current_cmd = 0.0
             return
         if flags & DriveFlags.QUICK_STOP or not flags & DriveFlags.ENABLE:
             self.state = RigState.DISABLED
             self.current_cmd = 0.0
+            self.armed = not flags & DriveFlags.ENABLE
             return
         if self.state == RigState.DISABLED:
+            if not self.armed:
+                self.current_cmd = 0.0
+                return
             self.state = RigState.ENABLED
             self.ever_enabled = True
+        self.armed = False
         self.current_cmd = current
 
     def fault(self, code: FaultCode) -> None:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import can
 
-from drivers.protocol import Codec, DriveCmd, FaultCode, PsdStatus, Rejection, RigState
+from drivers.protocol import Codec, DriveCmd, FaultCode, PsdStatus, Reason, Rejection, RigState
 from hil.config import ExperimentConfig
 from hil.realtime import apply_realtime, restore_realtime, wait_until
 from virtual_rig.drive import DriveConfig, DriveModel
@@ -48,6 +48,8 @@ class RigProcess:
         self.step_cost_ns: list[int] = []
         self.encoder_frames = 0
         self.send_errors = 0
+        self.recv_errors = 0
+        self.last_recv_error: str | None = None
         self.t_enable: float | None = None   # wall time of the first ENABLE (real-time)
         self.last_flags: int | None = None    # DriveFlags of the last valid DRIVE_CMD
         self.state_at_exit: str | None = None
@@ -60,7 +62,7 @@ class RigProcess:
         can_id, data = enc
         try:
             self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-        except can.CanError:
+        except (can.CanError, OSError, ValueError):
             self.send_errors += 1
 
     def _send_psd(self, sample) -> None:
@@ -96,17 +98,37 @@ class RigProcess:
                                                 self.drive.current, self.codec.stats.rejected_total))
 
     # -- frames in -----------------------------------------------------------
+    def _recv(self, timeout: float):
+        """One frame, or None; a receive error (junk python-can cannot unpack, a bus fault) is counted."""
+        try:
+            return self.bus.recv(timeout)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.recv_errors += 1
+            self.last_recv_error = f"{type(exc).__name__}: {exc}"
+            if timeout:
+                time.sleep(min(timeout, 0.01))   # a bus that fails at once must not become a busy loop
+            return None
+
     def _on_frame(self, msg: can.Message, now: float):
+        out_of_turn = self.codec.stats.stops_out_of_turn
         f = self.codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame)
+        enabled = self.drive.state == RigState.ENABLED
+        if isinstance(f, Rejection):
+            if enabled and f.can_id == self.exp.protocol.drive_cmd_id \
+                    and f.reason in (Reason.STALE_COUNTER, Reason.OUT_OF_SEQUENCE):
+                self.drive.fault(FaultCode.COUNTER_CONFLICT)   # two senders on DRIVE_CMD: stop, latched
+            return f
         if isinstance(f, DriveCmd):
             was = self.drive.state
             self.last_flags = f.flags
             self.drive.on_command(f.current_cmd, f.flags, f.counter, now)
+            if enabled and self.codec.stats.stops_out_of_turn != out_of_turn:
+                self.drive.fault(FaultCode.COUNTER_CONFLICT)   # the stop was applied; now latch
             if self.drive.state == RigState.ENABLED and was != RigState.ENABLED and self.t_enable is None:
                 self.t_enable = now
                 self.plant.state.t = 0.0      # scenario times count from the first ENABLE
             return f
-        return f if isinstance(f, Rejection) else None
+        return None
 
     def _step_plant(self, dt: float) -> None:
         i = self.drive.output(self.plant.trolley_position, self.plant.state.at_stop)
@@ -157,7 +179,7 @@ class RigProcess:
                 self._send_encoder()
                 self._send_status()
                 next_hello = now + self.run_cfg.handshake_period_s
-            msg = self.bus.recv(0.02)
+            msg = self._recv(0.02)
             if msg is None:
                 continue
             f = self._on_frame(msg, time.monotonic())
@@ -189,7 +211,7 @@ class RigProcess:
             if now - deadline > period:
                 self.overruns += 1
             for _ in range(2000):                       # drain, bounded so a flood cannot stall us
-                msg = self.bus.recv(0.0)
+                msg = self._recv(0.0)
                 if msg is None:
                     break
                 self._on_frame(msg, now)
@@ -226,6 +248,10 @@ class RigProcess:
             "frames_lost": s.lost,
             "frames_ignored": s.ignored,
             "send_errors": self.send_errors,
+            "recv_errors": self.recv_errors,
+            "last_recv_error": self.last_recv_error,
+            "frames_resynced": s.resyncs,
+            "stops_out_of_turn": s.stops_out_of_turn,
             "final_state": RigState(self.drive.state).name,
             "state_at_exit": self.state_at_exit,
             "last_command_flags": self.last_flags,

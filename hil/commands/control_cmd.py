@@ -3,10 +3,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from controller.errors import ConfigError
+
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
 from hil.commands.common import add_config_options, add_telemetry_options, config_from_args, parse_cases
 from hil.control import ControlRunConfig
-from hil.session import default_run_dir, run_control
+from hil.session import default_run_dir, make_run_dir, run_control
 
 
 def add_subparser(sub) -> None:
@@ -20,7 +22,8 @@ def add_subparser(sub) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="against `hil rig --lockstep`: as fast as the bus allows, bit-identical runs")
     p.add_argument("--fault-reset", action="store_true", help="clear a latched rig FAULT before the run")
-    p.add_argument("--run-dir", help="folder for the recording (default runs/<time>-case<N>)")
+    p.add_argument("--run-dir", help="folder for the recording (default runs/<time>-case<N>, made unique)")
+    p.add_argument("--force", action="store_true", help="reuse a non-empty --run-dir, overwriting its files")
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
 
@@ -32,8 +35,12 @@ def run(args) -> int:
     if args.rate is not None:
         over["control_rate_hz"] = args.rate
     exp = config_from_args(args, over)
-    (case,) = parse_cases(args.case)
-    run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(case)
+    cases = parse_cases(args.case)
+    if len(cases) != 1:
+        raise ConfigError(f"--case {args.case}: `hil control` runs one case; `hil demo --case all` runs them all")
+    (case,) = cases
+    run_dir = make_run_dir(Path(args.run_dir) if args.run_dir else default_run_dir(case),
+                           unique=not args.run_dir, force=args.force)
     bus_cfg = bus_config_from_args(args)
     kw = resolve(bus_cfg)
     bus = open_bus(bus_cfg)

@@ -68,7 +68,7 @@ def test_each_rejection_reason_is_typed_and_counted():
     assert rx.decode(can_id, good, is_extended=True).reason == Reason.WRONG_FORMAT
     assert rx.decode(0x555, b"\x00" * 8) is None and rx.stats.ignored == 1
     assert rx.stats.rejected == {"wrong_length": 1, "bad_crc": 1, "stale_counter": 1, "out_of_range": 1,
-                                 "wrong_format": 1}
+                                 "wrong_format": 1, "out_of_sequence": 0}
     assert rx.stats.accepted == 1
 
 
@@ -94,3 +94,47 @@ def test_ids_are_configurable_and_validated():
     assert cid == 0x200 and isinstance(Codec(ProtocolConfig(drive_cmd_id=0x200)).decode(cid, data), DriveCmd)
     with pytest.raises(ConfigError, match="drive_cmd_id"):
         ProtocolConfig(drive_cmd_id=0x800)
+
+
+def _drive_frames(n: int, flags: int = 1) -> list[bytes]:
+    tx = Codec()
+    return [tx.encode_drive_cmd(1.0, flags, k)[1] for k in range(n)]
+
+
+def test_replayed_old_frame_is_rejected_out_of_sequence_and_a_restarted_sender_is_followed():
+    from drivers.protocol import MAX_GAP, RESYNC_AFTER
+    rx = Codec(role="rig")
+    frames = _drive_frames(200)
+    for d in frames[:100]:
+        assert isinstance(rx.decode(0x110, d), DriveCmd)
+    assert rx.decode(0x110, frames[40]).reason == Reason.OUT_OF_SEQUENCE     # a replay of an old frame
+    assert rx.decode(0x110, frames[99]).reason == Reason.STALE_COUNTER       # the latest one again
+    assert isinstance(rx.decode(0x110, frames[99 + MAX_GAP]), DriveCmd)   # a step of MAX_GAP: still loss
+    assert rx.stats.lost == MAX_GAP - 1
+    # a restarted sender: its counters start again at 0; followed after RESYNC_AFTER in a row
+    restarted = _drive_frames(RESYNC_AFTER + 1)
+    for d in restarted[:RESYNC_AFTER - 1]:
+        assert rx.decode(0x110, d).reason == Reason.OUT_OF_SEQUENCE
+    assert isinstance(rx.decode(0x110, restarted[RESYNC_AFTER - 1]), DriveCmd)
+    assert isinstance(rx.decode(0x110, restarted[RESYNC_AFTER]), DriveCmd) and rx.stats.resyncs == 1
+
+
+def test_a_stop_is_accepted_whatever_its_counter_but_never_with_a_bad_crc():
+    rx = Codec(role="rig")
+    enables = _drive_frames(10)
+    for d in enables:
+        rx.decode(0x110, d)
+    tx = Codec()
+    for flags in (0x04 | 0x01, 0x00):                 # QUICK_STOP (even with ENABLE), and plain disable
+        for _ in range(10 - 1):
+            tx.encode_drive_cmd(0.0, flags, 0)
+        cid, stop = tx.encode_drive_cmd(0.0, flags, 0)   # counter 9: the same as the last ENABLE
+        f = rx.decode(cid, stop)
+        assert isinstance(f, DriveCmd) and f.flags == flags, f
+        bad = bytearray(stop)
+        bad[7] ^= 0xFF
+        assert rx.decode(cid, bytes(bad)).reason == Reason.BAD_CRC
+        tx = Codec()
+    assert rx.stats.stops_out_of_turn == 2
+    cid, enable = Codec().encode_drive_cmd(1.0, 1, 0)      # an ENABLE out of turn is still refused
+    assert rx.decode(cid, enable).reason == Reason.OUT_OF_SEQUENCE

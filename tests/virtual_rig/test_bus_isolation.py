@@ -27,7 +27,7 @@ s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("169.254.77.2"))
 s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
 for k in range(300):
-    cid, data = codec.encode_drive_cmd(30.0, int(DriveFlags.ENABLE), k)
+    cid, data = codec.encode_drive_cmd(30.0, int(DriveFlags.ENABLE) if k else 0, k)   # an enable edge
     d = pack_message(can.Message(arbitration_id=cid, data=data, is_extended_id=False, timestamp=time.time()))
     for p in ports:
         s.sendto(d, (target, p))
@@ -83,8 +83,9 @@ def test_a_lan_host_cannot_command_the_rig_on_the_default_bus(kind, lan_host, st
     s = rig.summary()
     if kind == "udp_multicast":
         assert "0.0.0.0" in rig.output                     # the exposure warning was printed
-        assert s["frames_accepted"] > 0 and s["last_command_flags"] == 1   # the threat is real
-        assert s["state_at_exit"] in ("ENABLED", "FAULT")
+        assert s["frames_accepted"] > 0 and s["last_command_flags"] == 1   # the threat is real:
+        # enabled at 30 A: into the end stop (TRAVEL_END_STOP), or the watchdog after the last frame
+        assert s["state_at_exit"] == "FAULT" and s["fault_code"] in ("TRAVEL_END_STOP", "WATCHDOG")
     else:
         assert "rig: real-time on crane_local:crane" in rig.output
         assert s["frames_accepted"] == 0 and s["last_command_flags"] is None

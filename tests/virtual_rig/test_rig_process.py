@@ -23,8 +23,11 @@ def start_rig(start_process, bus_args, *extra):
 
 
 def first_contact(link, timeout=60.0):
+    """Wait for the rig's first frames, then send one disabled DRIVE_CMD as a controller does: the
+    drive enables only on an edge (a disabled command, then ENABLE)."""
     assert wait_for(lambda: link.encoder.last is not None and link.psd.last is not None, timeout, link), \
         "the rig never sent ENCODER and PSD_ANGLE"
+    link.drive.command(0.0, 0, 0)
 
 
 def lockstep_run(start_process, bus_args, test_bus, steps=300, current=10.0):
