@@ -39,7 +39,8 @@ class BusConfig:
 
 def add_bus_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("bus (as python-can's tools; also CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE and ~/.canrc)")
-    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, kvaser, crane_local (default without vcan0)")
+    g.add_argument("-i", "--interface",
+                   help="python-can interface, e.g. socketcan, pcan, kvaser, crane_local (default without vcan0)")
     g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0, PCAN_USBBUS1, or a multicast group")
     g.add_argument("-b", "--bitrate", type=int, help="bitrate [bit/s] (protocol v1: 1000000)")
     g.add_argument("--bus-opt", action="append", default=[], metavar="KEY=VALUE",

@@ -27,6 +27,7 @@ import select
 import socket
 import stat
 import struct
+import sys
 import time
 
 import can
@@ -216,6 +217,16 @@ class LocalBus(can.BusABC):
                     buf = c.recv(4096)
                 except (BlockingIOError, InterruptedError):
                     continue
+                except ConnectionResetError:
+                    # the peer closed with frames of ours unread; frames it sent before closing are
+                    # still queued here and come next (dropping now would lose its last frames)
+                    try:
+                        buf = c.recv(4096)
+                    except (BlockingIOError, InterruptedError):
+                        continue
+                    except OSError:
+                        self._drop(key)
+                        continue
                 except OSError:
                     self._drop(key)
                     continue
@@ -247,6 +258,9 @@ class LocalBus(can.BusABC):
         if self._closed:
             return
         self._closed = True
+        if os.environ.get("HIL_LOCALBUS_DEBUG"):
+            print(f"localbus {self.name}: tx {self.tx_frames} dropped {self.tx_dropped} conns {len(self._conns)}",
+                  file=sys.stderr, flush=True)
         super().shutdown()
         try:
             os.unlink(self.path)

@@ -8,13 +8,14 @@ import dataclasses
 import math
 import tomllib
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from controller.config import ControllerConfig, NominalParams, PdGains, SmcGains, TrajectoryConfig
+from controller.config import ControllerConfig, TrajectoryConfig
 from controller.errors import ConfigError, require
 from controller.linkage import Linkage
 from drivers.protocol import ProtocolConfig
+from virtual_rig.drive import DriveConfig
 from virtual_rig.plant import DisturbanceConfig, RigParams
 from virtual_rig.scenarios import scenario_overrides
 from virtual_rig.sensors import EncoderConfig, PsdConfig
@@ -126,6 +127,7 @@ class ExperimentConfig:
     realtime: RealtimeConfig = RealtimeConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     protocol: ProtocolConfig = ProtocolConfig()    # CAN identifiers of protocol v1 (docs/protocol.md)
+    drive: DriveConfig = DriveConfig()             # the virtual rig's servo drive (virtual_rig/drive.py)
 
     def __post_init__(self) -> None:
         require(100.0 <= self.control_rate_hz <= 10000.0, "control_rate_hz", self.control_rate_hz,

@@ -199,7 +199,8 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         "frames_ignored": st.ignored, "send_errors": link.send_errors, "saturated_cycles": proc.saturated,
         "recv_errors": link.recv_errors, "last_recv_error": link.last_recv_error,
         "foreign_drive_cmds": link.foreign_drive_cmds, "frames_resynced": st.resyncs,
-        "csv": csv_stats, "bus_log": recording, "telemetry": telemetry, "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
+        "csv": csv_stats, "bus_log": recording, "telemetry": telemetry,
+        "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
         "events": proc.events,
     }
     if complete:

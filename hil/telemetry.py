@@ -3,7 +3,8 @@
 The control loop only offers items to a `BoundedWorker` (a deque append); the worker thread
 batches them and hands them to a publisher process that owns the Zenoh session
 (hil/telemetry_publisher.py), so Zenoh never runs inside the control process. If Zenoh cannot
-start, or a subscriber is slow or absent, telemetry is dropped and counted, and the loop goes on. Messages are JSON (UTF-8) so that a plain zenoh
+start, or a subscriber is slow or absent, telemetry is dropped and counted, and the loop goes on.
+Messages are JSON (UTF-8) so that a plain zenoh
 subscriber in any language can read them.
 """
 from __future__ import annotations

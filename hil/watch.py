@@ -73,7 +73,8 @@ class WatchState:
             out.append(f"cycle {r['cycle']:>6}  t = {r['time']:7.3f} s   state {self._state()}")
             out.append(f"  trolley_position {r['trolley_position']:8.4f} m   (cmd {r['trolley_position_cmd']:8.4f})"
                        f"   position_error {r['position_error']:+.5f} m")
-            out.append(f"  sway_angle       {math.degrees(r['sway_angle']):+8.3f} deg (ref {math.degrees(r['sway_angle_cmd']):+.3f})"
+            out.append(f"  sway_angle       {math.degrees(r['sway_angle']):+8.3f} deg "
+                       f"(ref {math.degrees(r['sway_angle_cmd']):+.3f})"
                        f"   sliding {r['sliding']:+.4f}")
             out.append(f"  current_cmd      {r['current_cmd']:+8.3f} A{'  SATURATED' if r['saturated'] else ''}"
                        f"   disturbance_estimate {r['disturbance_estimate']:+.3f}")

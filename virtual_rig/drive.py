@@ -5,19 +5,29 @@ State machine (CiA 402 in spirit, reduced to protocol v1's four states):
 | from      | event                                        | to        | note                         |
 |-----------|----------------------------------------------|-----------|------------------------------|
 | BOOT      | start-up done                                | DISABLED  |                              |
-| DISABLED  | DRIVE_CMD with ENABLE, without QUICK_STOP    | ENABLED   | only if the previous valid DRIVE_CMD had no ENABLE (an enable edge, as CiA 402's shutdown -> enable): a drive that restarted mid-run is not re-enabled by a stream of ENABLEs |
+| DISABLED  | DRIVE_CMD with ENABLE, without QUICK_STOP    | ENABLED   | on an edge only (note 1)     |
 | ENABLED   | DRIVE_CMD without ENABLE                     | DISABLED  | current to zero              |
 | ENABLED   | DRIVE_CMD with QUICK_STOP                    | DISABLED  | current to zero at once      |
 | ENABLED   | no valid DRIVE_CMD for watchdog_ms           | FAULT     | WATCHDOG, latched            |
 | ENABLED   | trolley at an end stop                       | FAULT     | TRAVEL_END_STOP, latched     |
-| ENABLED   | DRIVE_CMD counter repeated / out of sequence | FAULT     | COUNTER_CONFLICT (a second sender), latched; a stop in it is honoured first |
+| ENABLED   | DRIVE_CMD counter repeated / out of sequence | FAULT     | COUNTER_CONFLICT, latched (2)|
 | any       | injected fault                               | FAULT     | INJECTED, latched            |
 | FAULT     | DRIVE_CMD with FAULT_RESET                   | DISABLED  | only way out of FAULT        |
 
-Only ENABLED applies current.
+1. Only if the previous valid DRIVE_CMD had no ENABLE (an enable edge, as CiA 402's shutdown ->
+   enable operation): a drive that restarted mid-run is not re-enabled by a stream of ENABLEs.
+2. A second sender on DRIVE_CMD; a stop command in such a frame is honoured first.
+
+Only ENABLED applies the commanded current. Leaving ENABLED by any path (disable, QUICK_STOP,
+any fault) starts the **quick-stop ramp**: the drive applies i = -quick_stop_gain * q_dot (clamped
+at the current limit) to bring the crank to rest, then engages the **holding brake** when the
+crank rate falls below `brake_rate` or after `quick_stop_time_s`, whichever is first (a real servo
+drive's quick-stop/fault reaction, then its brake output). The brake is released on the next ENABLE.
+A drive that starts up is braked.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from controller.errors import require
@@ -29,11 +39,25 @@ class DriveConfig:
     current_limit: float = 30.0       # drive's own limit [A] (int16 mA on the bus)
     watchdog_ms: float = 20.0         # real-time mode only
     travel_limit_margin: float = 0.005  # current into a limit is blocked within this distance [m]
+    # Quick-stop ramp: ~50 ms time constant on the rig's ~5 kg m^2 crank-axis inertia at 2.06 N m/A.
+    quick_stop_gain: float = 50.0     # [A per rad/s of crank rate]
+    quick_stop_time_s: float = 0.3    # the brake engages at the latest this long after leaving ENABLED
+    brake_rate: float = 0.02          # [rad/s] crank rate below which the brake engages
 
     def __post_init__(self) -> None:
+        for name in ("current_limit", "watchdog_ms", "travel_limit_margin", "quick_stop_gain", "quick_stop_time_s",
+                     "brake_rate"):
+            v = getattr(self, name)
+            require(isinstance(v, (int, float)) and math.isfinite(v), f"drive.{name}", v, "must be a finite number")
+        require(self.quick_stop_gain >= 0, "drive.quick_stop_gain", self.quick_stop_gain, "must be >= 0 A s/rad")
+        require(0 < self.quick_stop_time_s <= 5.0, "drive.quick_stop_time_s", self.quick_stop_time_s,
+                "must be in (0, 5] s")
+        require(self.brake_rate > 0, "drive.brake_rate", self.brake_rate, "must be > 0 rad/s")
         require(0 < self.current_limit <= 32.767, "drive current_limit", self.current_limit, "must be in (0, 32.767] A")
-        require(self.watchdog_ms > 0, "watchdog_ms", self.watchdog_ms, "must be > 0 ms")
-        require(self.travel_limit_margin >= 0, "travel_limit_margin", self.travel_limit_margin, "must be >= 0 m")
+        require(0 < self.watchdog_ms <= 10_000, "watchdog_ms", self.watchdog_ms,
+                "must be in (0, 10000] ms (a watchdog that never trips is no watchdog)")
+        require(0 <= self.travel_limit_margin < 1.0, "travel_limit_margin", self.travel_limit_margin,
+                "must be in [0, 1) m")
 
 
 class DriveModel:
@@ -54,6 +78,8 @@ class DriveModel:
         self.echo = 0
         self.ever_enabled = False
         self.armed = False           # the last valid DRIVE_CMD had no ENABLE: the next ENABLE may enable
+        self.brake = True            # holding brake engaged (at start-up, and after each quick-stop ramp)
+        self.ramp_time: float | None = None   # [s] into the quick-stop ramp, None when not ramping
 
     def on_command(self, current: float, flags: int, counter: int, now: float) -> None:
         """A valid DRIVE_CMD arrived at time `now` [s]."""
@@ -90,12 +116,26 @@ class DriveModel:
                 and (now - self.last_cmd_time) * 1000.0 > self.cfg.watchdog_ms:
             self.fault(FaultCode.WATCHDOG)
 
-    def output(self, trolley_position: float, at_stop: bool) -> float:
-        """Current to apply now [A]: zero unless ENABLED, clamped, blocked into a travel limit."""
+    def output(self, trolley_position: float, at_stop: bool, crank_rate: float = 0.0, dt: float = 0.0) -> float:
+        """Current to apply now [A] for the next `dt` s: the command while ENABLED (clamped, blocked
+        into a travel limit), the quick-stop ramp after leaving ENABLED, zero once braked."""
         if self.state == RigState.ENABLED and at_stop:
             self.fault(FaultCode.TRAVEL_END_STOP)
-        i = self.current_cmd if self.state == RigState.ENABLED else 0.0
         lim = self.cfg.current_limit
+        if self.state == RigState.ENABLED:
+            self.brake, self.ramp_time = False, None
+            i = self.current_cmd
+        elif self.brake:
+            i = 0.0
+        else:
+            if self.ramp_time is None:
+                self.ramp_time = 0.0
+            if abs(crank_rate) < self.cfg.brake_rate or self.ramp_time >= self.cfg.quick_stop_time_s:
+                self.brake, self.ramp_time = True, None
+                i = 0.0
+            else:
+                i = -self.cfg.quick_stop_gain * crank_rate
+                self.ramp_time += dt
         self.current_limited = abs(i) > lim
         i = max(-lim, min(lim, i))
         m = self.cfg.travel_limit_margin

@@ -14,6 +14,10 @@ conserved (tests/virtual_rig/test_plant.py checks it).
 | input    | meaning                           | unit  |
 |----------|-----------------------------------|-------|
 | current  | motor current (after the drive)   | A     |
+| brake    | holding brake on the crank        | bool  |
+
+With the brake on, the crank is held (q_dot = 0) and only the pendulum moves, about a fixed
+trolley: m l^2 theta_ddot = l cos(theta) F_wind - c_sway theta_dot - m g l sin(theta).
 
 Kinematics: x = fw(q) (eq. 12), x_dot = J(q) q_dot (eq. 15); the load is at
 (x + l sin theta, -l cos theta).
@@ -33,7 +37,7 @@ from __future__ import annotations
 
 import math
 import random
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from controller.errors import require
 from controller.linkage import Linkage
@@ -200,13 +204,22 @@ class CranePlant:
         det = m11 * m22 - m12 * m12
         return (rhs1 * m22 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det
 
-    def step(self, current: float, dt: float) -> PlantState:
-        """Advance by dt [s] with the motor current held at `current` [A] (zero-order hold)."""
+    def _accel_braked(self, q, qd, th, thd, current, t_dis, f_wind):
+        """(0, theta_ddot) with the crank held by the brake (module docstring)."""
+        m, l, csw, mg = self._k[3], self._k[4], self._k[13], self._k[14]
+        return 0.0, (l * math.cos(th) * f_wind - csw * thd - mg * l * math.sin(th)) / (m * l * l)
+
+    def step(self, current: float, dt: float, brake: bool = False) -> PlantState:
+        """Advance by dt [s] with the motor current held at `current` [A] (zero-order hold); with
+        `brake` the crank is held still and the current has no effect."""
         s = self.state
         n = max(1, int(math.ceil(dt / self.p.physics_dt - 1e-9)))
         h = dt / n
-        acc = self._accel
+        acc = self._accel_braked if brake else self._accel
+        if brake:
+            s.q_dot = 0.0
         q, qd, th, thd, t = s.q, s.q_dot, s.theta, s.theta_dot, s.t
+        hit_stop = False
         for _ in range(n):
             td = self._torque_dis_at(t)
             fw = self._wind_at(t, h)
@@ -222,12 +235,12 @@ class CranePlant:
             th += h * (thd + h * (b1 + b2 + b3) / 6.0)
             thd += h * (b1 + 2.0 * b2 + 2.0 * b3 + b4) / 6.0
             t += h
-            s.at_stop = False
             if q < self.q_min or q > self.q_max:   # inelastic end stop
                 q = min(max(q, self.q_min), self.q_max)
                 if (q == self.q_min and qd < 0) or (q == self.q_max and qd > 0):
                     qd = 0.0
-                s.at_stop = True
+                hit_stop = True
             s.wind = fw
+        s.at_stop = hit_stop                       # any sub-step of this step touched an end stop
         s.q, s.q_dot, s.theta, s.theta_dot, s.t = q, qd, th, thd, t
         return s

@@ -13,26 +13,38 @@ import math
 import signal
 import statistics
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import can
 
+from controller.errors import require
 from drivers.protocol import Codec, DriveCmd, FaultCode, PsdStatus, Reason, Rejection, RigState
 from hil.config import ExperimentConfig
 from hil.realtime import apply_realtime, restore_realtime, wait_until
-from virtual_rig.drive import DriveConfig, DriveModel
+from virtual_rig.drive import DriveModel
 from virtual_rig.plant import CranePlant
 from virtual_rig.sensors import PsdCamera, encoder_counts
+
+
+STEP_COST_SAMPLES = 4096
 
 
 @dataclass(frozen=True)
 class RigRunConfig:
     lockstep: bool = False
-    drive: DriveConfig = DriveConfig()
     status_period_s: float = 0.1          # RIG_STATUS at 10 Hz
     handshake_period_s: float = 0.05      # lockstep: re-send the first measurement until the first DRIVE_CMD
     inject_fault_at: float | None = None  # [s] after the first ENABLE
     duration: float | None = None         # stop by itself after this many seconds [s]
+
+    def __post_init__(self) -> None:
+        if self.inject_fault_at is not None:
+            require(math.isfinite(self.inject_fault_at) and self.inject_fault_at >= 0, "--inject-fault-at",
+                    self.inject_fault_at, "must be a finite time >= 0 s after the first ENABLE")
+        if self.duration is not None:
+            require(math.isfinite(self.duration) and self.duration > 0, "--duration", self.duration,
+                    "must be a finite time > 0 s")
 
 
 class RigProcess:
@@ -40,14 +52,16 @@ class RigProcess:
         self.exp, self.run_cfg, self.bus = exp, run, bus
         self.plant = CranePlant(exp.rig, exp.disturbances)
         self.camera = PsdCamera(exp.psd)
-        self.drive = DriveModel(run.drive, exp.rig.travel_min, exp.rig.travel_max)
+        self.drive = DriveModel(exp.drive, exp.rig.travel_min, exp.rig.travel_max)
         self.codec = Codec(exp.protocol, role="rig")
         self.stop_requested = False
         self.steps = 0
         self.overruns = 0
-        self.step_cost_ns: list[int] = []
+        # the cost of the last STEP_COST_SAMPLES plant steps only: a long run must not grow (locked) memory
+        self.step_cost_ns: deque[int] = deque(maxlen=STEP_COST_SAMPLES)
         self.encoder_frames = 0
         self.send_errors = 0
+        self._injected = False
         self.recv_errors = 0
         self.last_recv_error: str | None = None
         self.t_enable: float | None = None   # wall time of the first ENABLE (real-time)
@@ -89,6 +103,7 @@ class RigProcess:
             self.telemetry.rig_state({"t": st.t, "trolley_position": self.plant.trolley_position,
                                       "sway_angle": st.theta, "crank_angle": st.q,
                                       "drive_state": RigState(self.drive.state).name, "current": self.drive.current,
+                                      "brake": self.drive.brake,
                                       "fault_code": FaultCode(self.drive.fault_code).name,
                                       "overruns": self.overruns, "plant_steps": self.steps})
 
@@ -131,14 +146,19 @@ class RigProcess:
         return None
 
     def _step_plant(self, dt: float) -> None:
-        i = self.drive.output(self.plant.trolley_position, self.plant.state.at_stop)
+        st = self.plant.state
+        braked = self.drive.brake
+        i = self.drive.output(self.plant.trolley_position, st.at_stop, st.q_dot, dt)
+        if self.drive.brake != braked and self.telemetry is not None:
+            self.telemetry.event("brake", "engaged" if self.drive.brake else "released",
+                                 trolley_position=self.plant.trolley_position, t=st.t)
         t0 = time.perf_counter_ns()
-        self.plant.step(i, dt)
+        self.plant.step(i, dt, brake=self.drive.brake)
         self.step_cost_ns.append(time.perf_counter_ns() - t0)
         self.steps += 1
         inj = self.run_cfg.inject_fault_at
-        if inj is not None and self.t_enable is not None and self.plant.state.t >= inj \
-                and self.drive.fault_code == FaultCode.NONE:
+        if inj is not None and not self._injected and self.t_enable is not None and self.plant.state.t >= inj:
+            self._injected = True             # once: a FAULT_RESET clears it for good
             self.drive.fault(FaultCode.INJECTED)
 
     # -- loops ---------------------------------------------------------------

@@ -1,11 +1,9 @@
 """`hil rig`: run the virtual rig on the bus until stopped."""
 from __future__ import annotations
 
-import sys
 
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
 from hil.commands.common import add_config_options, add_telemetry_options, config_from_args
-from virtual_rig.drive import DriveConfig
 from virtual_rig.process import RigRunConfig, serve
 
 
@@ -15,17 +13,16 @@ def add_subparser(sub) -> None:
     add_config_options(p)
     add_telemetry_options(p, "rig_listen")
     p.add_argument("--lockstep", action="store_true", help="advance one control period per DRIVE_CMD")
-    p.add_argument("--watchdog-ms", type=float, default=DriveConfig.watchdog_ms, help="drive watchdog (real-time)")
+    p.add_argument("--watchdog-ms", type=float, help="drive watchdog [ms] (real-time; default drive.watchdog_ms, 20)")
     p.add_argument("--inject-fault-at", type=float, metavar="S", help="latch an INJECTED fault S s after ENABLE")
     p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S s")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    exp = config_from_args(args)
+    exp = config_from_args(args, {"drive": {"watchdog_ms": args.watchdog_ms}} if args.watchdog_ms is not None else None)
     bus_kw = resolve(bus_config_from_args(args))
-    run_cfg = RigRunConfig(lockstep=args.lockstep, drive=DriveConfig(watchdog_ms=args.watchdog_ms),
-                           inject_fault_at=args.inject_fault_at, duration=args.duration)
+    run_cfg = RigRunConfig(lockstep=args.lockstep, inject_fault_at=args.inject_fault_at, duration=args.duration)
     bus = open_bus(bus_config_from_args(args))
     print(f"rig: {'lockstep' if args.lockstep else 'real-time'} on {describe(bus_kw)}, scenario '{exp.scenario}'",
           flush=True)

@@ -152,3 +152,15 @@ def test_no_network_socket_is_opened(root):
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_a_peer_that_sends_and_closes_at_once_loses_nothing(root):
+    """A peer that leaves with frames of ours unread makes our next read fail with ECONNRESET before
+    its own last frames: those must still be delivered (can.player ends this way)."""
+    a, b = LocalBus("ch"), LocalBus("ch")
+    b.send(msg(0x10))                       # unread by a when it closes
+    for i in range(3):
+        a.send(msg(0x20 + i))
+    a.shutdown()
+    assert [m.arbitration_id for m in drain(b)] == [0x20, 0x21, 0x22]
+    b.shutdown()

@@ -1,6 +1,6 @@
 import cantools
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from pathlib import Path
 

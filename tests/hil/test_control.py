@@ -190,7 +190,7 @@ def test_realtime_silent_rig_stops_within_the_sensor_timeout(start_process, bus_
         time.sleep(0.5)
         rig.stop()
         # woken up, the rig reads the QUICK_STOP and the disable that were waiting for it
-        assert rig.summary()["last_command_flags"] == 0
+        assert rig.summary()["last_command_flags"] == 0, rig.summary()
     assert ctl.p.returncode == 3, ctl.output
     res, data = load_run(tmp_path / how)
     assert res["result"].startswith(("encoder silent", "PSD camera silent")), res["result"]

@@ -10,7 +10,6 @@ import argparse
 import json
 import signal
 import threading
-import time
 
 import zenoh
 

@@ -33,7 +33,7 @@ def test_small_oscillation_period_with_trolley_held():
     # A huge motor inertia holds the trolley; the load swings at 2 pi sqrt(l/g).
     rp = RigParams(**LOSSLESS, motor_inertia=1e9, initial_sway=0.01)
     p = CranePlant(rp)
-    dt, th, crossings, t = 1e-3, [], [], []
+    dt, crossings = 1e-3, []
     for k in range(20000):
         prev = p.state.theta
         p.step(0.0, dt)

@@ -1,6 +1,4 @@
 """`hil rig` as a real subprocess on a real bus; the test plays the controller."""
-import math
-import signal
 import time
 from pathlib import Path
 
@@ -8,7 +6,7 @@ import can
 import pytest
 
 from drivers.devices import RigLink
-from drivers.protocol import DriveFlags, EncoderStatus, RigState
+from drivers.protocol import DriveFlags, EncoderStatus
 from tests.helpers import ENABLE, lockstep_exchange, wait_for
 
 
@@ -145,3 +143,33 @@ def test_realtime_rig_stays_at_rest_until_the_first_enable(start_process, bus_ar
     assert link.encoder.frames > 100 and link.encoder.counts == first
     assert abs(link.psd.sway_angle) < 1e-6
     rig.stop()
+
+
+def _vm_kb(pid: int) -> dict[str, int]:
+    out = {}
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith(("VmRSS:", "VmLck:")):
+            k, v = line.split(":")
+            out[k] = int(v.split()[0])
+    return out
+
+
+def test_rig_memory_stays_flat_over_a_long_lockstep_run(start_process, bus_args, test_bus):
+    """60 000 plant steps (a minute of rig time) as fast as the bus allows: the rig's memory after
+    10 000 steps and after 60 000 is the same within 1 MB (its per-step cost list once grew by
+    ~36 bytes a step, 1.8 MB over this run)."""
+    if bus_args[0][1] == "socketcan":
+        pytest.skip("a minute of steps is too slow under emulation; the memory does not depend on the bus")
+    rig = start_rig(start_process, bus_args, "--lockstep", "--scenario", "nominal", "--no-telemetry")
+    link = RigLink(test_bus)
+    first_contact(link)
+    marks = {}
+    for k in range(60_001):
+        lockstep_exchange(link, 0.5 if (k // 2000) % 2 == 0 else -0.5, ENABLE, k)
+        if k in (10_000, 60_000):
+            marks[k] = _vm_kb(rig.p.pid)
+    rig.stop()
+    assert rig.summary()["plant_steps"] == 60_001
+    grow = marks[60_000]["VmRSS"] - marks[10_000]["VmRSS"]
+    assert grow < 1024, marks
+    assert marks[60_000].get("VmLck", 0) - marks[10_000].get("VmLck", 0) < 1024, marks

@@ -1,0 +1,217 @@
+"""Hostile input and faults end to end: `hil control` against `hil rig` on a real bus, with the test
+as the attacker. Each test states the attack and checks what the rig did and what was recorded."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import numpy as np
+
+from drivers.bus import open_bus
+from drivers.protocol import Codec, DriveFlags, EncoderStatus
+from hil.report import read_csv
+from tests.conftest import progress_time
+from tests.hil.test_control import (PROTO, RIG_WATCHDOG, TOLERANT, check_recording_complete, disable_commands_at_end,
+                                    load_run, realtime_only, run_pair, write)
+
+ENABLE = int(DriveFlags.ENABLE)
+
+
+class Spoofer(threading.Thread):
+    """Answers each of the controller's ENABLE DRIVE_CMDs at once with its own ENABLE at 30 A that
+    takes the *next* counter, so the controller's next frame arrives with a counter already used."""
+
+    def __init__(self, bus_cfg):
+        super().__init__(daemon=True)
+        self.bus = open_bus(bus_cfg)
+        self.codec = Codec(PROTO)
+        self.sent: list[float] = []
+        self.encoder: list[tuple[float, bool]] = []     # (time, DRIVE_ENABLED) of every ENCODER frame seen
+        self.done = threading.Event()
+
+    def run(self):
+        try:
+            while not self.done.is_set():
+                msg = self.bus.recv(0.05)
+                if msg is not None and msg.arbitration_id == PROTO.encoder_id:
+                    self.encoder.append((msg.timestamp, bool(msg.data[4] & EncoderStatus.DRIVE_ENABLED)))
+                if msg is None or msg.arbitration_id != PROTO.drive_cmd_id:
+                    continue
+                if msg.data[2] != ENABLE or (self.sent and msg.timestamp < self.sent[-1]):
+                    continue
+                self.codec._tx[PROTO.drive_cmd_id] = (msg.data[6] + 1) & 0xFF
+                cid, data = self.codec.encode_drive_cmd(30.0, ENABLE, 0)
+                self.sent.append(time.time())
+                self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+        finally:
+            self.bus.shutdown()
+
+
+def test_a_spoofer_taking_the_next_counter_cannot_lock_out_the_stop(start_process, bus_args, tmp_path):
+    """Attack: a node takes the next rolling counter (issue 9.3). Expected: the controller sees a
+    second sender and stops, its QUICK_STOP is honoured whatever its counter, the rig latches
+    COUNTER_CONFLICT, and the drive is off within a few ms of the first spoofed frame."""
+    realtime_only(bus_args)
+    cfg = write(tmp_path, "rt.toml", TOLERANT)
+    rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG)
+    ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "s"), "--config", cfg)
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 1.0, timeout=60)
+    spoofer = Spoofer(bus_args[1])
+    spoofer.start()
+    ctl.p.wait(timeout=60)
+    time.sleep(0.3)
+    spoofer.done.set()
+    spoofer.join(10)
+    ctl.stop()
+    rig.stop()
+    assert ctl.p.returncode == 3, ctl.output
+    res, data = load_run(tmp_path / "s")
+    assert ("second sender on DRIVE_CMD" in res["result"] or "COUNTER_CONFLICT" in res["result"]
+            or "out of sequence" in res["result"]), res["result"]
+    assert spoofer.sent, "the spoofer never sent"
+    frames = check_recording_complete(tmp_path / "s", res, data)
+    disable_commands_at_end(frames)
+    s = rig.summary()
+    # Either the rig saw the conflict (FAULT, latched), or the controller's stop came first and the
+    # spoofer's frame then arrived stale: never left enabled.
+    assert (s["state_at_exit"], s["fault_code"]) in (("FAULT", "COUNTER_CONFLICT"), ("DISABLED", "NONE")), s
+    # how long the spoofer had the drive, from the rig's ENCODER frames as a bus node sees them (the
+    # issue measured the drive still at 30 A 22 ms after the controller's disable)
+    t0 = spoofer.sent[0]
+    after = [(t, on) for t, on in spoofer.encoder if t > t0]
+    first_off = next(t for t, on in after if not on)
+    assert first_off - t0 < 0.050, first_off - t0
+    assert not any(on for t, on in after if t > first_off)   # and it stayed off
+
+
+def test_junk_datagrams_and_unpackable_frames_crash_neither_process(start_process, udp_bus_args, tmp_path):
+    """Attack: `sendto(b"junk")` and a datagram python-can cannot unpack (an 11-bit frame with id
+    0x900) on udp_multicast, in both processes' sockets, during a run (issue 9.2). Expected: both
+    count them and go on; the run completes and its folder is whole."""
+    from can.interfaces.udp_multicast.utils import pack_message
+    cfg = write(tmp_path, "short.toml", "[trajectory]\nduration = 6.0\n")
+    port = int(udp_bus_args[0][-1].split("=")[1])
+    rig = start_process("rig", *udp_bus_args[0], "--lockstep", "--config", cfg)
+    ctl = start_process("control", *udp_bus_args[0], "--lockstep", "--config", cfg, "--case", "5",
+                        "--run-dir", str(tmp_path / "j"))
+    bad = can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False)
+    raw = pack_message(bad).replace(b"\xcd\x01\x23", b"\xcd\x09\x00")   # msgpack uint16 0x123 -> 0x900
+    assert raw != pack_message(bad)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    sent = 0
+    while ctl.p.poll() is None and sent < 300:
+        s.sendto(b"junk", ("239.74.163.2", port))
+        s.sendto(raw, ("239.74.163.2", port))
+        sent += 2
+        time.sleep(0.005)
+    ctl.p.wait(timeout=120)
+    ctl.stop()
+    rig.stop()
+    assert ctl.p.returncode == 0, ctl.output
+    res, data = load_run(tmp_path / "j")
+    assert res["complete"] and res["recv_errors"] > 0 and "CanOperationError" in res["last_recv_error"]
+    check_recording_complete(tmp_path / "j", res, data)
+    assert rig.summary()["recv_errors"] > 0
+    # on udp_multicast every DRIVE_CMD comes back to its sender: logged once all the same
+    frames = list(can.LogReader(str(tmp_path / "j" / "bus.log")))
+    cmds = [m for m in frames if m.arbitration_id == PROTO.drive_cmd_id]
+    assert all(not m.is_rx for m in cmds)
+    assert len(cmds) == res["cycles"] + 3           # + the first disabled command, QUICK_STOP, disable
+    ts = [m.timestamp for m in frames]
+    assert all(b >= a for a, b in zip(ts, ts[1:]))   # monotonic: can.player replays it in order
+
+
+def test_fault_reset_recovers_a_latched_fault_in_real_time(start_process, bus_args, tmp_path):
+    """A FAULT latched by one run is cleared by `hil control --fault-reset` in the next (issue 9.7),
+    and refused without it."""
+    realtime_only(bus_args)
+    cfg = write(tmp_path, "rt.toml", TOLERANT + "[trajectory]\nduration = 6.0\n")
+    rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG, "--inject-fault-at", "0.5")
+    runs = {}
+    for tag, extra in (("first", ()), ("no-reset", ()), ("reset", ("--fault-reset",))):
+        ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / tag),
+                            "--config", cfg, "--no-telemetry", *extra)
+        ctl.p.wait(timeout=120)
+        ctl.stop()
+        runs[tag] = (ctl.p.returncode, json.loads((tmp_path / tag / "result.json").read_text()))
+    rig.stop()
+    assert runs["first"][0] == 3 and "FAULT (INJECTED)" in runs["first"][1]["result"]
+    assert runs["no-reset"][0] == 3 and "--fault-reset" in runs["no-reset"][1]["result"]
+    # the rig injects its fault once (0.5 s after its first ENABLE), so after the reset the run completes
+    assert runs["reset"][0] == 0, runs["reset"][1]["result"]
+    assert any(e["kind"] == "fault_reset" for e in runs["reset"][1]["events"])
+
+
+def test_kill_9_keeps_the_csv_rows_up_to_the_last_quarter_second(start_process, bus_args, tmp_path):
+    realtime_only(bus_args)
+    cfg = write(tmp_path, "rt.toml", TOLERANT)
+    rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG)
+    ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "k"), "--config", cfg)
+    line = ctl.wait_line(lambda s: (progress_time(s) or 0) >= 2.0, timeout=60)
+    ctl.p.kill()
+    ctl.p.wait(timeout=30)
+    time.sleep(1.0)                   # longer than the rig's 300 ms watchdog
+    rig.stop()
+    data = read_csv(tmp_path / "k" / "timeseries.csv")
+    t_seen = progress_time(line)
+    assert len(data["time"]) > 0 and data["time"][-1] >= t_seen - 0.5
+    assert np.all(np.diff(data["time"]) > 0) and not np.isnan(data["current_cmd"]).any()
+    # the rig's watchdog stopped the drive nobody commanded any more
+    assert rig.summary()["fault_code"] == "WATCHDOG"
+
+
+def test_run_dir_is_never_overwritten_without_force(start_process, bus_args, tmp_path):
+    d = tmp_path / "taken"
+    d.mkdir()
+    (d / "result.json").write_text("{}")
+    ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(d), "--no-telemetry")
+    ctl.p.wait(timeout=60)
+    ctl.stop()
+    assert ctl.p.returncode == 2 and "--force" in ctl.output
+    assert (d / "result.json").read_text() == "{}"
+
+
+def test_disk_full_is_refused_before_the_drive_is_touched(start_process, bus_args, tmp_path):
+    """A run folder on a 1 MB filesystem (the recording needs ~18 MB): error before any ENABLE."""
+    if os.getuid() != 0:
+        import pytest
+        pytest.skip("needs root to mount a small tmpfs")
+    small = tmp_path / "small"
+    small.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(small)], capture_output=True)
+    if r.returncode:
+        import pytest
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
+    try:
+        ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(small / "r"), "--no-telemetry")
+        ctl.p.wait(timeout=60)
+        ctl.stop()
+        assert ctl.p.returncode == 2 and "MB free" in ctl.output, ctl.output
+    finally:
+        subprocess.run(["umount", str(small)], capture_output=True)
+
+
+def test_bus_log_replays_into_a_rig_without_one_stale_counter(start_process, bus_args, tmp_path):
+    """bus.log holds each DRIVE_CMD once, in order: replayed with can.player into a fresh rig, every
+    DRIVE_CMD is accepted (the issue saw 15 001 stale-counter rejections)."""
+    cfg = write(tmp_path, "short.toml", "[trajectory]\nduration = 6.0\n")
+    ctl, rig = run_pair(start_process, bus_args, tmp_path, "rec", config=cfg)
+    assert ctl.p.returncode == 0, ctl.output
+    log = tmp_path / "rec" / "bus.log"
+    n_cmds = sum(1 for m in can.LogReader(str(log)) if m.arbitration_id == PROTO.drive_cmd_id)
+    rig2 = start_process("rig", *bus_args[0], "--lockstep", "--config", cfg, "--no-telemetry")
+    rig2.wait_line(lambda s: s.startswith("rig: "), 60)
+    time.sleep(0.5)
+    subprocess.run([sys.executable, "-m", "can.player", *bus_args[0], str(log)], check=True, timeout=300,
+                   capture_output=True)
+    time.sleep(0.5)
+    rig2.stop(signal.SIGTERM)
+    s = rig2.summary()
+    assert sum(s["frames_rejected"].values()) == 0 and s["frames_lost"] == 0, s
+    assert s["frames_accepted"] == n_cmds and s["last_command_flags"] == 0, s
