@@ -92,6 +92,7 @@ class TelemetryConfig:
     timing_period_s: float = 1.0
     rig_state_period_s: float = 0.1
     queue_size: int = 100_000
+    status_includes_config: bool = True          # false: the status queryables do not hand out the configuration
 
     def __post_init__(self) -> None:
         require(self.mode in ("peer", "client", "router"), "telemetry.mode", self.mode, "must be peer, client or router")

@@ -149,7 +149,8 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
                         "time": None, "run_dir": str(run_dir)}
             p = proc_ref[0]
             return {"state": p.state, "case": run.case, "lockstep": run.lockstep, "cycle": p.k,
-                    "time": p.k * p.period if p.k >= 0 else None, "run_dir": str(run_dir), "config": to_dict(exp)}
+                    "time": p.k * p.period if p.k >= 0 else None, "run_dir": str(run_dir),
+                    **({"config": to_dict(exp)} if exp.telemetry.status_includes_config else {})}
         tel = Telemetry(exp.telemetry, "control", exp.telemetry.listen, status, exp.telemetry.key("status"))
         if tel.active:
             out(f"telemetry: Zenoh {exp.telemetry.mode} on {exp.telemetry.listen or exp.telemetry.config_file}, "

@@ -41,8 +41,10 @@ def main() -> int:
                 for name in PUBLISHED}
         token = session.liveliness().declare_token(cfg.key("alive", header["process"]))
 
+        status_key = header["status_key"]
+
         def on_query(query):
-            query.reply(query.key_expr, latest_status[0])
+            query.reply(status_key, latest_status[0])   # each process on its own key, even for `hil/**`
 
         queryable = session.declare_queryable(header["status_key"], on_query)
     except Exception as exc:

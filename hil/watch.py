@@ -23,7 +23,8 @@ class WatchState:
         self.status: dict[str, dict] = {}
         self.messages = 0
         self.rows = 0
-        self.gaps = 0                      # telemetry cycles missing between messages
+        self.gaps = 0                      # telemetry cycles missing between messages since joining
+        self.first_cycle: int | None = None   # the first cycle this watcher saw (joined late: > 0)
         self._last_cycle: int | None = None
         self._window = window_s
         self._arrivals: collections.deque = collections.deque()   # (time, rows)
@@ -43,8 +44,8 @@ class WatchState:
                 first = rows[0][0]
                 if self._last_cycle is not None and first > self._last_cycle + 1:
                     self.gaps += first - self._last_cycle - 1
-                if self._last_cycle is not None and first == 0:
-                    self.gaps = 0          # a new run
+                if self.first_cycle is None or (self._last_cycle is not None and first == 0):
+                    self.gaps, self.first_cycle = 0, first   # joined, or a new run
                 self._last_cycle = rows[-1][0]
                 self.latest_row = dict(zip(cols, rows[-1]))
                 self.rows += len(rows)
@@ -66,8 +67,9 @@ class WatchState:
         out = []
         procs = "  ".join(f"{p}: {'up' if a else 'gone'}" for p, a in sorted(self.alive.items())) or "none seen yet"
         out.append(f"processes  {procs}")
+        joined = f" (joined at cycle {self.first_cycle})" if self.first_cycle else ""
         out.append(f"telemetry  {self.row_rate(now):7.1f} cycles/s   {self.rows} cycles, {self.messages} messages, "
-                   f"{self.gaps} cycles missed")
+                   f"{self.gaps} cycles missed{joined}")
         r = self.latest_row
         if r:
             out.append(f"cycle {r['cycle']:>6}  t = {r['time']:7.3f} s   state {self._state()}")
@@ -95,7 +97,7 @@ class WatchState:
         for e in reversed(self.events):
             if e.get("process") == "control" and e.get("kind") == "state":
                 return e["text"]
-        return "?"
+        return self.status.get("control", {}).get("state", "?")   # joined late: what the queryable said
 
 
 def raw_line(key: str, payload=None, liveliness: str | None = None) -> str:

@@ -290,7 +290,8 @@ def serve(exp: ExperimentConfig, run: RigRunConfig, bus: can.BusABC, out=print) 
         def status() -> dict:
             return {"state": RigState(rig.drive.state).name, "fault_code": FaultCode(rig.drive.fault_code).name,
                     "mode": "lockstep" if run.lockstep else "realtime", "plant_steps": rig.steps,
-                    "t": rig.plant.state.t, "config": to_dict(exp)}
+                    "t": rig.plant.state.t,
+                    **({"config": to_dict(exp)} if exp.telemetry.status_includes_config else {})}
         rig.telemetry = Telemetry(exp.telemetry, "rig", exp.telemetry.rig_listen, status,
                                   exp.telemetry.key("rig", "status"))
 

@@ -68,9 +68,20 @@ def run(args) -> int:
         print(f"watching {key} via {args.zenoh_config or args.zenoh_connect} (Ctrl-C to stop)", flush=True)
     end = time.monotonic() + args.duration if args.duration else None
     tty = sys.stdout.isatty()
+    status_key = cfg.key("**")
+    next_query = 0.0
     try:
         while end is None or time.monotonic() < end:
             time.sleep(0.25)
+            if not args.raw and time.monotonic() >= next_query:
+                # ask the status queryables: a watcher that joins late learns the state at once
+                next_query = time.monotonic() + 2.0
+                try:
+                    for reply in session.get(status_key, timeout=0.5):
+                        if reply.ok is not None and str(reply.ok.key_expr).endswith("/status"):
+                            on_sample(reply.ok)
+                except Exception:      # a query that fails is retried at the next refresh
+                    pass
             if not args.raw:
                 with lock:
                     view = state.render()

@@ -100,6 +100,7 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
 
     res = json.loads((tmp_path / "run" / "result.json").read_text())
     assert res["telemetry"]["rows_published"] == 6001 and res["telemetry"]["dropped"] == 0
+    assert res["telemetry"]["error"] is None        # the status was asked before the loop existed: no error
 
     events = [r["payload"] for r in recs if r["type"] == "sample" and r["key"] == "hil/crane1/events"]
     states = [e["text"] for e in events if e["process"] == "control" and e["kind"] == "state"]
@@ -111,6 +112,8 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
     rig_state = [r["payload"] for r in recs if r["type"] == "sample" and r["key"] == "hil/crane1/rig/state"]
     assert rig_state and max(s["trolley_position"] for s in rig_state) > 1.0
 
+    keyed = {(r["key"], r["payload"].get("process")) for r in recs if r["type"] == "reply"}
+    assert keyed == {("hil/crane1/status", "control"), ("hil/crane1/rig/status", "rig")}   # each on its own key
     replies = [r["payload"] for r in recs if r["type"] == "reply"]
     ctl_replies = [r for r in replies if r.get("process") == "control" and "config" in r]
     # answered while waiting for the rig (the test held the rig back until it did)

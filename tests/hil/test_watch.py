@@ -33,6 +33,18 @@ def test_watch_state_counts_cycles_gaps_and_rate_and_renders_the_latest_values()
     assert "control: gone" in w.render(now=0.9)
 
 
+def test_a_watcher_joining_late_takes_the_state_from_the_status_and_counts_from_where_it_joined():
+    w = WatchState(window_s=1.0)
+    w.on_sample("hil/crane1/status", {"process": "control", "state": "RUNNING"}, now=0.0)
+    w.on_sample("hil/crane1/telemetry", msg(440, 10), now=0.0)
+    view = w.render(now=0.1)
+    assert "state RUNNING" in view and "0 cycles missed (joined at cycle 440)" in view
+    w.on_sample("hil/crane1/telemetry", msg(455, 10), now=0.2)      # 450-454 lost after joining
+    assert w.gaps == 5 and "5 cycles missed (joined at cycle 440)" in w.render(now=0.3)
+    w.on_sample("hil/crane1/telemetry", msg(0, 10), now=0.4)        # the next run starts
+    assert w.gaps == 0 and "joined" not in w.render(now=0.5)
+
+
 def raw_records(proc):
     return [json.loads(line) for line in proc.lines if line.startswith("{")]
 
