@@ -14,6 +14,7 @@ import threading
 import time
 from pathlib import Path
 
+from controller.errors import HilError
 from drivers.bus import describe
 from hil.config import ExperimentConfig, to_toml
 from hil.metrics import Metrics
@@ -115,7 +116,7 @@ class Demo:
         ctl.stop()
         if result is None:
             tail = "\n".join(ctl.lines[-15:])
-            raise RuntimeError(f"case {case}: the controller ended without a result (exit {ctl.p.returncode}):\n{tail}")
+            raise HilError(f"case {case}: the controller ended without a result (exit {ctl.p.returncode}):\n{tail}")
         result["run_dir"] = str(run_dir)
         result["exit_code"] = ctl.p.returncode
         return result

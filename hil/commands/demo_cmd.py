@@ -4,7 +4,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from drivers.bus import add_bus_options, bus_config_from_args, resolve
+from drivers.bus import add_bus_options, bus_config_from_args, open_bus, resolve
 from hil.commands.common import add_config_options, add_telemetry_options, config_from_args, parse_cases
 from hil.demo import Demo
 
@@ -31,5 +31,6 @@ def run(args) -> int:
     exp = config_from_args(args, over)
     cases = parse_cases(args.case)
     kw = resolve(bus_config_from_args(args))
+    open_bus(bus_config_from_args(args)).shutdown()   # a bus that cannot open: one clear error, before any child
     root = Path(args.out) / f"{time.strftime('%Y%m%d-%H%M%S')}-demo"
     return Demo(exp, kw, root, out=lambda s: print(s, flush=True), rig_watchdog_ms=DEMO_RIG_WATCHDOG_MS).run(cases)

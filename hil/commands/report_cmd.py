@@ -19,10 +19,24 @@ def add_subparser(sub) -> None:
 def report(run_dir: Path) -> str:
     for name in ("result.json", "timeseries.csv", "config.toml"):
         if not (run_dir / name).is_file():
-            raise ConfigError(f"{run_dir}: not a run folder (no {name})")
-    result = json.loads((run_dir / "result.json").read_text())
+            hint = ("; the run did not finish (killed?): its timeseries.csv and bus.log are readable directly"
+                    if name == "result.json" and (run_dir / "timeseries.csv").is_file() else "")
+            raise ConfigError(f"{run_dir}: not a run folder (no {name}){hint}")
+    try:
+        result = json.loads((run_dir / "result.json").read_text())
+        for key in ("case", "result", "complete", "timing"):
+            if key not in result:
+                raise ValueError(f"no {key!r}")
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{run_dir / 'result.json'}: not a result this tool wrote ({exc}); "
+                          "the CSVs and bus.log may still be read directly") from None
     exp = load_config(run_dir / "config.toml")
-    data = read_csv(run_dir / "timeseries.csv")
+    try:
+        data = read_csv(run_dir / "timeseries.csv")
+        if "time" not in data:
+            raise ValueError("no 'time' column")
+    except (ValueError, StopIteration, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{run_dir / 'timeseries.csv'}: not a time series this tool wrote ({exc or 'empty'})") from None
     lines = [f"{run_dir}: case {result['case']}, {result['result']}, {len(data['time'])} cycles"]
     if result["complete"]:
         lines.append(table_ii({result["case"]: metrics_of(exp, data)}))   # recomputed from the recording
