@@ -11,6 +11,7 @@ import time
 
 import can
 import numpy as np
+import pytest
 
 from drivers.bus import open_bus
 from drivers.protocol import Codec, DriveFlags, EncoderStatus
@@ -166,7 +167,8 @@ def test_kill_9_keeps_the_csv_rows_up_to_the_last_quarter_second(start_process, 
     assert rig.summary()["fault_code"] == "WATCHDOG"
 
 
-def test_run_dir_is_never_overwritten_without_force(start_process, bus_args, tmp_path):
+def test_run_dir_is_never_overwritten_without_force(start_process, host_bus_args, tmp_path):
+    bus_args = host_bus_args            # refused before any bus is opened
     d = tmp_path / "taken"
     d.mkdir()
     (d / "result.json").write_text("{}")
@@ -177,16 +179,15 @@ def test_run_dir_is_never_overwritten_without_force(start_process, bus_args, tmp
     assert (d / "result.json").read_text() == "{}"
 
 
-def test_disk_full_is_refused_before_the_drive_is_touched(start_process, bus_args, tmp_path):
+def test_disk_full_is_refused_before_the_drive_is_touched(start_process, host_bus_args, tmp_path):
     """A run folder on a 1 MB filesystem (the recording needs ~18 MB): error before any ENABLE."""
+    bus_args = host_bus_args
     if os.getuid() != 0:
-        import pytest
         pytest.skip("needs root to mount a small tmpfs")
     small = tmp_path / "small"
     small.mkdir()
     r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(small)], capture_output=True)
     if r.returncode:
-        import pytest
         pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
     try:
         ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(small / "r"), "--no-telemetry")
@@ -200,6 +201,8 @@ def test_disk_full_is_refused_before_the_drive_is_touched(start_process, bus_arg
 def test_bus_log_replays_into_a_rig_without_one_stale_counter(start_process, bus_args, tmp_path):
     """bus.log holds each DRIVE_CMD once, in order: replayed with can.player into a fresh rig, every
     DRIVE_CMD is accepted (the issue saw 15 001 stale-counter rejections)."""
+    if bus_args[0][1] == "socketcan":
+        pytest.skip("bus.log's content does not depend on the bus, and two 6 s runs are too slow under emulation")
     cfg = write(tmp_path, "short.toml", "[trajectory]\nduration = 6.0\n")
     ctl, rig = run_pair(start_process, bus_args, tmp_path, "rec", config=cfg)
     assert ctl.p.returncode == 0, ctl.output
