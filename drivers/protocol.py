@@ -182,7 +182,10 @@ class LinkStats:
 
 
 # A counter step above this is not frame loss but a replay, a second sender or a restarted node.
-MAX_GAP = 32
+# 100 frames is 0.1 s at 1 kHz, beyond any sensor timeout: a real gap that long is caught as silence
+# first. A replay older than 255 - MAX_GAP frames passes as "loss", but the next genuine frame then
+# steps back and is rejected, so the replay is still seen.
+MAX_GAP = 100
 RESYNC_AFTER = 3   # consecutive in-sequence frames of a new sequence before it is followed
 
 
@@ -216,6 +219,11 @@ class Codec:
             del self._decoders[cfg.drive_cmd_id]
         elif role is not None:
             raise ValueError(f"role = {role!r}: expected 'rig', 'controller' or None")
+
+    def forget_sequences(self) -> None:
+        """Start following every identifier's counter afresh (after frames were knowingly skipped)."""
+        self._rx_last.clear()
+        self._new_seq.clear()
 
     # -- encoding ------------------------------------------------------------
     def _seal(self, can_id: int, body6: bytes) -> bytes:

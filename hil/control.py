@@ -196,8 +196,21 @@ class ControlProcess:
             self.observer.on_cycle(k, row, out.saturated)
 
     # -- phases ------------------------------------------------------------------
+    def _discard_backlog(self) -> int:
+        """Frames queued since the bus opened (start-up can take seconds: Zenoh, real-time set-up)
+        are stale, and the socket may have overflowed meanwhile: read them away (bus.log still gets
+        them), then follow the counters afresh. Bounded, so a flood cannot hold the start."""
+        link, n = self.link, 0
+        while n < 100_000 and link.recv(0.0) is not None:
+            n += 1
+        link.codec.forget_sequences()
+        if n:
+            self._event("backlog", f"{n} frame(s) queued before the start discarded")
+        return n
+
     def _wait_sensors(self) -> None:
         self._set_state("WAIT_SENSORS")
+        self._discard_backlog()
         link = self.link
         end = time.monotonic() + self.exp.safety.first_contact_timeout_s
         while link.encoder.last is None or link.psd.last is None:

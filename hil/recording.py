@@ -102,8 +102,9 @@ class CsvStream:
     `proc.recording_error`, which the safety supervisor turns into a safe stop.
     """
 
-    def __init__(self, run_dir: Path, proc, columns, timing_columns, period: float = 0.25, timing_lag: int = 50):
-        self.proc, self.period, self.lag = proc, period, timing_lag
+    def __init__(self, run_dir: Path, columns, timing_columns, period: float = 0.25, timing_lag: int = 50):
+        """Opens both files and writes their headers (raises OSError where it cannot); `start(proc)`."""
+        self.proc, self.period, self.lag = None, period, timing_lag
         self._files = []
         self._written = [0, 0]
         self.error: str | None = None
@@ -114,7 +115,13 @@ class CsvStream:
             self._files.append(f)
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, name="csv", daemon=True)
+
+    def start(self, proc, bus_log: "BusLog | None" = None) -> "CsvStream":
+        """Stream `proc.rows` / `proc.timing` up to `proc.cycles` from now on; a failing `bus_log`
+        writer is reported the same way as a failing CSV write."""
+        self.proc, self._bus_log = proc, bus_log
         self._thread.start()
+        return self
 
     def _write(self, final: bool) -> None:
         done = self.proc.cycles                       # rows 0..done-1 are complete
@@ -136,6 +143,10 @@ class CsvStream:
             except (OSError, ValueError) as exc:
                 self._fail(exc)
                 return
+            w = self._bus_log.worker if self._bus_log is not None else None
+            if w is not None and (w.errors or w.dropped) and self.proc.recording_error is None:
+                self.proc.recording_error = (f"writing bus.log: {w.errors} write error(s), {w.dropped} frame(s) "
+                                             f"dropped ({w.last_error or 'queue full'})")
 
     def _fail(self, exc: Exception) -> None:
         self.error = f"{type(exc).__name__}: {exc}"
@@ -144,6 +155,10 @@ class CsvStream:
     def close(self) -> dict:
         """Write what is left and close; returns {"rows": ..., "complete": ..., "error": ...}."""
         self._done.set()
+        if self.proc is None:
+            for f in self._files:
+                f.close()
+            return {"rows": 0, "timing_rows": 0, "complete": False, "error": "never started"}
         self._thread.join(10)
         if self.error is None:
             try:

@@ -138,7 +138,11 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         (run_dir / "config.toml").write_text(to_toml(exp))
     except OSError as exc:
         raise ConfigError(f"run folder {run_dir}: cannot write config.toml ({exc})") from None
-    log = BusLog(run_dir / "bus.log", channel=channel)
+    try:
+        csvs = CsvStream(run_dir, COLUMNS, TIMING_COLUMNS)
+        log = BusLog(run_dir / "bus.log", channel=channel)
+    except OSError as exc:
+        raise ConfigError(f"run folder {run_dir}: cannot create the recording ({exc})") from None
     link = RigLink(TappedBus(bus, log), exp.protocol)
     proc_ref: list = []
     tel = observer = None
@@ -158,7 +162,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         observer = TelemetryObserver(tel, proc_ref, round(exp.telemetry.timing_period_s * exp.control_rate_hz))
     proc = ControlProcess(exp, run, link, observer=observer)
     proc_ref.append(proc)
-    csvs = CsvStream(run_dir, proc, COLUMNS, TIMING_COLUMNS)
+    csvs.start(proc, log)
 
     def on_signal(signum, frame):
         proc.stop_signal = signal.Signals(signum).name

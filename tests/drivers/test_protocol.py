@@ -104,13 +104,15 @@ def _drive_frames(n: int, flags: int = 1) -> list[bytes]:
 def test_replayed_old_frame_is_rejected_out_of_sequence_and_a_restarted_sender_is_followed():
     from drivers.protocol import MAX_GAP, RESYNC_AFTER
     rx = Codec(role="rig")
-    frames = _drive_frames(200)
+    frames = _drive_frames(301)
     for d in frames[:100]:
         assert isinstance(rx.decode(0x110, d), DriveCmd)
     assert rx.decode(0x110, frames[40]).reason == Reason.OUT_OF_SEQUENCE     # a replay of an old frame
     assert rx.decode(0x110, frames[99]).reason == Reason.STALE_COUNTER       # the latest one again
     assert isinstance(rx.decode(0x110, frames[99 + MAX_GAP]), DriveCmd)   # a step of MAX_GAP: still loss
     assert rx.stats.lost == MAX_GAP - 1
+    for d in frames[100 + MAX_GAP:301]:                # on to counter 300 & 0xFF = 44
+        assert isinstance(rx.decode(0x110, d), DriveCmd)
     # a restarted sender: its counters start again at 0; followed after RESYNC_AFTER in a row
     restarted = _drive_frames(RESYNC_AFTER + 1)
     for d in restarted[:RESYNC_AFTER - 1]:

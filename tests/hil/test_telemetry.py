@@ -178,3 +178,31 @@ def test_zenoh_that_cannot_start_is_reported_and_the_run_goes_on(start_process, 
     assert res["complete"] and res["cycles"] == 6001
     assert res["telemetry"]["active"] is False and res["telemetry"]["error"]
     assert "telemetry off: Zenoh did not start" in ctl.output
+
+
+def test_a_frozen_publisher_process_delays_the_exit_by_a_bounded_time(start_process, host_bus_args, tmp_path):
+    """The controller's own Zenoh publisher process stops (SIGSTOP): the pipe to it fills, and at the
+    end the controller waits at most Telemetry.close's timeout, kills it and writes result.json
+    (the issue measured an unbounded 87 s)."""
+    bus_args = host_bus_args
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[trajectory]\nduration = 6.0\n")
+    ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--config", str(cfg),
+                        "--run-dir", str(tmp_path / "run"), "--no-progress",
+                        "--zenoh-listen", f"tcp/127.0.0.1:{next(_ports)}")
+    ctl.wait_line(lambda s: s.startswith("telemetry: Zenoh"), timeout=60)
+    children = open(f"/proc/{ctl.p.pid}/task/{ctl.p.pid}/children").read().split()
+    assert len(children) == 1
+    os.kill(int(children[0]), signal.SIGSTOP)          # the publisher freezes before the run starts
+    rig = start_process("rig", *bus_args[0], "--lockstep", "--config", str(cfg), "--no-telemetry")
+    t0 = time.monotonic()
+    ctl.wait_line(lambda s: s.startswith("control result"), timeout=120)   # printed after the close
+    after_start = time.monotonic() - t0
+    ctl.p.wait(timeout=30)
+    rig.stop()
+    assert ctl.p.returncode == 0, ctl.output
+    res = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert res["complete"] and res["telemetry"]["close_timed_out"]
+    # the run itself (lockstep) plus the bounded close (3 s to drain, 3 s after the kill), with a
+    # margin for this machine; unbounded, the line would never come
+    assert after_start < res["timing"]["wall_s"] + 30

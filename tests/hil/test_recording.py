@@ -1,0 +1,115 @@
+"""Recording pieces without processes: streamed CSVs, a full disk, the bus log's completeness,
+own loop-backs and timestamps, run folders."""
+import os
+import time
+
+import can
+import numpy as np
+import pytest
+
+from controller.errors import ConfigError
+from hil.control import TIMING_COLUMNS
+from hil.recording import BusLog, CsvStream, TappedBus
+from hil.report import read_csv
+from hil.session import make_run_dir
+from hil.simulate import COLUMNS
+
+
+class FakeProc:
+    def __init__(self, n):
+        self.rows = np.arange(n * len(COLUMNS), dtype=float).reshape(n, len(COLUMNS))
+        self.timing = np.full((n, len(TIMING_COLUMNS)), np.nan)
+        self.timing[:, 0] = np.arange(n)
+        self.cycles = 0
+        self.recording_error = None
+
+
+def test_csv_rows_are_on_disk_while_the_run_goes_and_complete_at_close(tmp_path):
+    proc = FakeProc(1000)
+    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, period=0.02, timing_lag=10).start(proc)
+    proc.cycles = 400
+    time.sleep(0.2)
+    mid = read_csv(tmp_path / "timeseries.csv")
+    assert len(mid["time"]) == 400 and np.array_equal(mid["time"], proc.rows[:400, 0])   # before close
+    assert len(read_csv(tmp_path / "timing.csv")["cycle"]) == 390                        # trails by the lag
+    proc.cycles = 1000
+    st = s.close()
+    assert st == {"rows": 1000, "timing_rows": 1000, "complete": True, "error": None}
+    assert np.array_equal(read_csv(tmp_path / "timeseries.csv")["current_cmd"], proc.rows[:, -1])
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_full_disk_mid_run_sets_the_recording_error_the_supervisor_stops_on(tmp_path):
+    os.symlink("/dev/full", tmp_path / "timeseries.csv")      # every write: ENOSPC
+    proc = FakeProc(100)
+    with pytest.raises(OSError):                            # the header cannot even be flushed
+        CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS)
+    os.unlink(tmp_path / "timeseries.csv")
+    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, period=0.01)
+    s._files[0] = open("/dev/full", "w")                    # the disk fills after the start
+    s.start(proc)
+    proc.cycles = 50
+    time.sleep(0.2)
+    assert proc.recording_error and "No space left" in proc.recording_error
+    st = s.close()
+    assert not st["complete"] and "No space left" in st["error"]
+
+
+def test_bus_log_is_complete_only_when_nothing_was_dropped(tmp_path):
+    log = BusLog(tmp_path / "bus.log")
+    for i in range(100):
+        log.offer(can.Message(arbitration_id=i, data=b"\x01", is_extended_id=False, timestamp=1.0 + i))
+    st = log.close()
+    assert st["complete"] and st["frames_written"] == 100
+    assert len(list(can.LogReader(str(tmp_path / "bus.log")))) == 100
+    log = BusLog(tmp_path / "bus2.log")
+    log.worker.maxsize = 0                                  # nothing fits: every frame dropped
+    log.offer(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
+    st = log.close()
+    assert not st["complete"] and st["dropped"] == 1
+
+
+def test_tapped_bus_logs_each_sent_frame_once_and_keeps_time_monotonic(tmp_path):
+    bus = can.Bus(interface="virtual", channel="tap", receive_own_messages=True)   # loops back, as udp_multicast
+    other = can.Bus(interface="virtual", channel="tap")
+    log = BusLog(tmp_path / "bus.log")
+    tap = TappedBus(bus, log)
+    try:
+        for i in range(20):
+            tap.send(can.Message(arbitration_id=0x110, data=bytes([i]), is_extended_id=False))
+        other.send(can.Message(arbitration_id=0x120, data=b"\x07", is_extended_id=False, timestamp=1.0))  # an old stamp
+        got = []
+        while (m := tap.recv(0.2)) is not None:
+            got.append(m)
+        assert [m.arbitration_id for m in got] == [0x120] and tap.own_echoes == 20
+    finally:
+        log.close()
+        bus.shutdown()
+        other.shutdown()
+    frames = list(can.LogReader(str(tmp_path / "bus.log")))
+    assert [m.arbitration_id for m in frames] == [0x110] * 20 + [0x120]
+    ts = [m.timestamp for m in frames]
+    assert all(b >= a for a, b in zip(ts, ts[1:]))
+
+
+def test_run_folders_are_unique_and_never_reused_without_force(tmp_path):
+    a = make_run_dir(tmp_path / "20261213-120000-case5", unique=True)
+    b = make_run_dir(tmp_path / "20261213-120000-case5", unique=True)     # the same second
+    assert a != b and b.name == "20261213-120000-case5-2" and a.is_dir() and b.is_dir()
+    (a / "result.json").write_text("{}")
+    with pytest.raises(ConfigError, match="--force"):
+        make_run_dir(a, unique=False)
+    assert make_run_dir(a, unique=False, force=True) == a
+    assert make_run_dir(tmp_path / "empty", unique=False).is_dir()
+
+
+def test_a_failing_bus_log_stops_the_run_too(tmp_path):
+    proc = FakeProc(10)
+    log = BusLog(tmp_path / "bus.log")
+    log._writer.file.close()                                # every write now fails
+    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, period=0.01).start(proc, log)
+    log.offer(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
+    time.sleep(0.2)
+    assert proc.recording_error and proc.recording_error.startswith("writing bus.log: 1 write error")
+    s.close()
+    log.worker.close()
