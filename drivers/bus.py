@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from dataclasses import dataclass, field
 
 import can
@@ -55,6 +56,27 @@ def bus_config_from_args(args) -> BusConfig:
             raise ConfigError(f"--bus-opt {item!r}: expected KEY=VALUE")
         opts[key] = can.util.cast_from_string(value)
     return BusConfig(args.interface, args.channel, args.bitrate, opts)
+
+
+class ReceiveErrors:
+    """`bus.recv` that never raises: a receive error (a datagram the interface cannot unpack, such
+    as junk on udp_multicast, or a bus fault) is counted and reads as "nothing received"; a bus that
+    fails at once is not turned into a busy loop. Both processes read through one of these."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.count = 0
+        self.last: str | None = None
+
+    def recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.count += 1
+            self.last = f"{type(exc).__name__}: {exc}"
+            if timeout:
+                time.sleep(min(timeout, 0.01))
+            return None
 
 
 def vcan0_present() -> bool:

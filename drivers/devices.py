@@ -8,11 +8,11 @@ Another device map (a user's DBC, a CiA 402 drive) replaces this module, not the
 from __future__ import annotations
 
 import math
-import time
 
 import can
 
 from controller.linkage import Linkage
+from drivers.bus import ReceiveErrors
 from drivers.protocol import (Codec, EncoderFrame, EncoderStatus, ProtocolConfig, PsdFrame, PsdStatus,
                               Rejection, RigStatusFrame)
 
@@ -140,30 +140,30 @@ class RigLink:
         self.psd = psd or PsdCamera()
         self.drive = MotorDrive(self)
         self.send_errors = 0
-        self.recv_errors = 0
-        self.last_recv_error: str | None = None
+        self._rx = ReceiveErrors(bus)
         self.foreign_drive_cmds = 0             # DRIVE_CMD frames on the bus this node did not send
         self.rejections: list[Rejection] = []   # the most recent few, for messages
 
     def send(self, can_id: int, data: bytes) -> bool:
         try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), timeout=0.0)
             return True
         except (can.CanError, OSError, ValueError):
             self.send_errors += 1
             return False
 
     def recv(self, timeout: float) -> can.Message | None:
-        """One frame or None. A receive error (a datagram the interface cannot unpack, a bus fault) is
-        counted in `recv_errors`, never raised: the supervisor's silence checks see a dead bus."""
-        try:
-            return self.bus.recv(timeout)
-        except (can.CanError, OSError, ValueError) as exc:
-            self.recv_errors += 1
-            self.last_recv_error = f"{type(exc).__name__}: {exc}"
-            if timeout:
-                time.sleep(min(timeout, 0.01))
-            return None
+        """One frame or None, never raising (drivers/bus.py ReceiveErrors): the supervisor's silence
+        checks see a bus that keeps failing."""
+        return self._rx.recv(timeout)
+
+    @property
+    def recv_errors(self) -> int:
+        return self._rx.count
+
+    @property
+    def last_recv_error(self) -> str | None:
+        return self._rx.last
 
     def handle(self, msg: can.Message, now: float):
         if msg.arbitration_id == self.protocol.drive_cmd_id and not msg.is_extended_id:

@@ -10,8 +10,9 @@ LAN reaches it (hop limit 0 only limits what this host *sends*), and one junk da
 - `<root>` (``$HIL_LOCALBUS_DIR``, else ``$XDG_RUNTIME_DIR/crane-hil-bus``, else
   ``/tmp/crane-hil-bus-<uid>``) and the channel folder are mode 0700 and owned by this user
   (refused otherwise), so only this user's processes (and root) can send;
-- `send()` writes the frame to every connection, non-blocking
-  (a stopped peer cannot block the sender: the frame is counted in `tx_dropped` for that peer);
+- `send()` writes the frame to every connection; a peer whose buffer is full is waited for up to
+  the send timeout (0 for the real-time processes: a stopped peer never blocks them), then that
+  copy is dropped and counted in `tx_dropped`;
 - a socket never receives its own frames (SocketCAN's default), and a datagram that is not a
   well-formed frame is counted in `rx_malformed` and skipped, never raised.
 
@@ -39,6 +40,7 @@ _HEAD = struct.Struct("<2sBBBId")
 _MAGIC, _VERSION = b"CL", 1
 _EXT, _RTR, _ERR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
 _instances = itertools.count()
+MAX_SEND_WAIT_S = 1.0
 
 
 def bus_root() -> str:
@@ -121,6 +123,7 @@ class LocalBus(can.BusABC):
             raise can.CanInitializationError(f"crane_local: cannot bind {self.path}: {exc}") from exc
         self._listener.setblocking(False)
         self._conns: dict[str, socket.socket] = {}   # peer name (or "in-<fd>" for accepted) -> connection
+        self._peer_gone: set[str] = set()             # peers that cannot take frames any more
         self._dir_mtime = -1
         self._own: list[can.Message] = []
         self.tx_frames = 0
@@ -185,23 +188,39 @@ class LocalBus(can.BusABC):
             self._conns[f"in-{c.fileno()}"] = c
 
     def _drop(self, key: str) -> None:
+        self._peer_gone.discard(key)
         c = self._conns.pop(key, None)
         if c is not None:
             c.close()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Deliver to every peer. A peer whose buffer is full (it is stalled, or slower than us) is
+        waited for up to `timeout` s (None: up to MAX_SEND_WAIT_S, so a stopped peer cannot hang
+        a tool such as can.player), then that copy is dropped and counted in `tx_dropped`.
+        Real-time senders pass timeout=0: never wait."""
         if self._closed:
             raise can.CanOperationError("crane_local: bus is shut down")
         buf = pack(msg)
         self._refresh_peers()
         self._accept()
+        wait = MAX_SEND_WAIT_S if timeout is None else max(0.0, timeout)
+        deadline = time.monotonic() + wait
         for key, c in list(self._conns.items()):
-            try:
-                c.send(buf)
-            except (BlockingIOError, InterruptedError):
-                self.tx_dropped += 1
-            except OSError:               # the peer ended
-                self._drop(key)
+            if key in self._peer_gone:
+                continue
+            while True:
+                try:
+                    c.send(buf)
+                    break
+                except (BlockingIOError, InterruptedError):
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        self.tx_dropped += 1
+                        break
+                    select.select([], [c], [], left)
+                except OSError:           # the peer ended; what it sent before is still ours to read:
+                    self._peer_gone.add(key)   # the connection closes at its end-of-file
+                    break
         self.tx_frames += 1
         if self.receive_own_messages:
             self._own.append(pack_copy(msg, self.channel))

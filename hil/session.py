@@ -202,6 +202,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         "expected_cycles": exp.n_steps + 1, "timing": timing,
         "frames_accepted": st.accepted, "frames_rejected": dict(st.rejected), "frames_lost": st.lost,
         "frames_ignored": st.ignored, "send_errors": link.send_errors, "saturated_cycles": proc.saturated,
+        "bus_tx_dropped": getattr(bus, "tx_dropped", None),
         "recv_errors": link.recv_errors, "last_recv_error": link.last_recv_error,
         "foreign_drive_cmds": link.foreign_drive_cmds, "frames_resynced": st.resyncs,
         "csv": csv_stats, "bus_log": recording, "telemetry": telemetry,

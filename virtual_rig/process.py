@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import can
 
 from controller.errors import require
+from drivers.bus import ReceiveErrors
 from drivers.protocol import Codec, DriveCmd, FaultCode, PsdStatus, Reason, Rejection, RigState
 from hil.config import ExperimentConfig
 from hil.realtime import apply_realtime, restore_realtime, wait_until
@@ -62,8 +63,7 @@ class RigProcess:
         self.encoder_frames = 0
         self.send_errors = 0
         self._injected = False
-        self.recv_errors = 0
-        self.last_recv_error: str | None = None
+        self._rx = ReceiveErrors(bus)
         self.t_enable: float | None = None   # wall time of the first ENABLE (real-time)
         self.last_flags: int | None = None    # DriveFlags of the last valid DRIVE_CMD
         self.state_at_exit: str | None = None
@@ -75,7 +75,7 @@ class RigProcess:
     def _send(self, enc) -> None:
         can_id, data = enc
         try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), timeout=0.0)
         except (can.CanError, OSError, ValueError):
             self.send_errors += 1
 
@@ -114,15 +114,7 @@ class RigProcess:
 
     # -- frames in -----------------------------------------------------------
     def _recv(self, timeout: float):
-        """One frame, or None; a receive error (junk python-can cannot unpack, a bus fault) is counted."""
-        try:
-            return self.bus.recv(timeout)
-        except (can.CanError, OSError, ValueError) as exc:
-            self.recv_errors += 1
-            self.last_recv_error = f"{type(exc).__name__}: {exc}"
-            if timeout:
-                time.sleep(min(timeout, 0.01))   # a bus that fails at once must not become a busy loop
-            return None
+        return self._rx.recv(timeout)     # never raises: errors counted (drivers/bus.py)
 
     def _on_frame(self, msg: can.Message, now: float):
         out_of_turn = self.codec.stats.stops_out_of_turn
@@ -268,8 +260,9 @@ class RigProcess:
             "frames_lost": s.lost,
             "frames_ignored": s.ignored,
             "send_errors": self.send_errors,
-            "recv_errors": self.recv_errors,
-            "last_recv_error": self.last_recv_error,
+            "bus_tx_dropped": getattr(self.bus, "tx_dropped", None),   # crane_local: copies a stalled peer missed
+            "recv_errors": self._rx.count,
+            "last_recv_error": self._rx.last,
             "frames_resynced": s.resyncs,
             "stops_out_of_turn": s.stops_out_of_turn,
             "final_state": RigState(self.drive.state).name,

@@ -4,6 +4,7 @@ import socket
 import stat
 import subprocess
 import sys
+import time
 
 import can
 import pytest
@@ -164,3 +165,27 @@ def test_a_peer_that_sends_and_closes_at_once_loses_nothing(root):
     a.shutdown()
     assert [m.arbitration_id for m in drain(b)] == [0x20, 0x21, 0x22]
     b.shutdown()
+
+
+def test_a_slow_reader_that_also_replies_gets_everything_a_peer_sent_before_it_exited(root):
+    """The sender waits for a slow reader (its default send timeout) and exits at once; the reader's
+    replies to the gone peer fail, which must not throw away what the peer sent before it left."""
+    reader = LocalBus("ch")
+    child = subprocess.Popen([sys.executable, "-c", (
+        "import can\n"
+        "a = can.Bus(interface='crane_local', channel='ch')\n"
+        "for i in range(3000):\n"
+        "    a.send(can.Message(arbitration_id=0x110, data=i.to_bytes(4, 'little'), is_extended_id=False))\n"
+        "assert a.tx_dropped == 0\n"
+        "a.shutdown()\n")])
+    got = []
+    try:
+        while (m := reader.recv(2.0)) is not None:
+            got.append(int.from_bytes(m.data, "little"))
+            reader.send(msg(0x120), timeout=0)
+            if len(got) % 100 == 0:
+                time.sleep(0.01)                # slower than the sender
+        assert child.wait(30) == 0
+    finally:
+        reader.shutdown()
+    assert got == list(range(3000))

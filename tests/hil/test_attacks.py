@@ -207,13 +207,31 @@ def test_bus_log_replays_into_a_rig_without_one_stale_counter(start_process, bus
     ctl, rig = run_pair(start_process, bus_args, tmp_path, "rec", config=cfg)
     assert ctl.p.returncode == 0, ctl.output
     log = tmp_path / "rec" / "bus.log"
-    n_cmds = sum(1 for m in can.LogReader(str(log)) if m.arbitration_id == PROTO.drive_cmd_id)
+    cmds = [m for m in can.LogReader(str(log)) if m.arbitration_id == PROTO.drive_cmd_id]
+    n_cmds, last_counter = len(cmds), cmds[-1].data[6]
     rig2 = start_process("rig", *bus_args[0], "--lockstep", "--config", cfg, "--no-telemetry")
     rig2.wait_line(lambda s: s.startswith("rig: "), 60)
+    latest = {}                              # the rig's last ENCODER frame, read all along (never a full queue)
+    done = threading.Event()
+
+    def follow():
+        watch = open_bus(bus_args[1])
+        while not done.is_set():
+            m = watch.recv(0.1)
+            if m is not None and m.arbitration_id == PROTO.encoder_id:
+                latest["echo"], latest["enabled"] = m.data[5], bool(m.data[4] & EncoderStatus.DRIVE_ENABLED)
+        watch.shutdown()
+
+    follower = threading.Thread(target=follow, daemon=True)
+    follower.start()
     time.sleep(0.5)
     subprocess.run([sys.executable, "-m", "can.player", *bus_args[0], str(log)], check=True, timeout=300,
                    capture_output=True)
-    time.sleep(0.5)
+    end = time.monotonic() + 60             # until the rig has answered the final disable (a loaded host lags)
+    while time.monotonic() < end and not (latest.get("echo") == last_counter and latest.get("enabled") is False):
+        time.sleep(0.05)
+    done.set()
+    follower.join(5)
     rig2.stop(signal.SIGTERM)
     s = rig2.summary()
     assert sum(s["frames_rejected"].values()) == 0 and s["frames_lost"] == 0, s
