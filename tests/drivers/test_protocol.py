@@ -4,8 +4,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pathlib import Path
 
-from drivers.protocol import (Codec, DriveCmd, EncoderFrame, ProtocolConfig, PsdFrame, Reason, Rejection,
-                              RigStatusFrame, crc8, frame_crc)
+from drivers.protocol import (Codec, DriveCmd, EncoderFrame, EncoderStatus, ProtocolConfig, PsdFrame, PsdStatus, Reason,
+                              Rejection, RigStatusFrame, crc8, frame_crc)
 from controller.errors import ConfigError
 
 DBC = cantools.database.load_file(str(Path(__file__).parents[2] / "drivers" / "crane.dbc"))
@@ -34,7 +34,9 @@ def test_encoder_round_trip_and_dbc_agreement(counts, status, echo):
     assert Codec().decode(can_id, data) == EncoderFrame(counts, status, echo, 0)
     d = DBC.decode_message(can_id, data)
     assert d["position"] == counts and d["echo"] == echo
-    assert d["drive_enabled"] == status & 1 and d["travel_limit"] == status >> 4 & 1
+    for bit, name in enumerate(("drive_enabled", "fault", "watchdog_tripped", "current_limited", "travel_limit")):
+        assert d[name] == status >> bit & 1, name
+        assert d[name] == bool(status & EncoderStatus[name.upper()]), name     # the codec's names agree
 
 
 @given(st.integers(-3_141_593, 3_141_593), st.integers(0, 3))
@@ -42,7 +44,9 @@ def test_psd_round_trip_and_dbc_agreement(urad, status):
     can_id, data = Codec().encode_psd(urad, status)
     f = Codec().decode(can_id, data)
     assert f == PsdFrame(urad * 1e-6, status, 0)
-    assert DBC.decode_message(can_id, data)["sway_angle"] == pytest.approx(urad * 1e-6, abs=1e-12)
+    d = DBC.decode_message(can_id, data)
+    assert d["sway_angle"] == pytest.approx(urad * 1e-6, abs=1e-12)
+    assert d["valid"] == bool(status & PsdStatus.VALID) and d["out_of_range"] == bool(status & PsdStatus.OUT_OF_RANGE)
 
 
 @given(st.integers(0, 3), st.integers(0, 255), st.integers(-32768, 32767), st.integers(0, 0xFFFF))
@@ -51,6 +55,7 @@ def test_rig_status_round_trip_and_dbc_agreement(state, fault, ma, rejected):
     assert Codec().decode(can_id, data) == RigStatusFrame(state, fault, ma * 0.001, rejected, 0)
     d = DBC.decode_message(can_id, data, decode_choices=False)
     assert (d["state"], d["fault_code"], d["rejected_frames"]) == (state, fault, rejected)
+    assert d["measured_current"] == pytest.approx(ma / 1000, abs=1e-9)
 
 
 def test_each_rejection_reason_is_typed_and_counted():

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.config import load_config
 from hil.report import read_csv
 from tests.conftest import progress_time
 
@@ -70,7 +71,8 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
     cfg.write_text("[trajectory]\nduration = 6.0\n")
     p, out = probe(listen=f"tcp/127.0.0.1:{port}", query="hil/crane1/**/status")
     # the controller first: it waits for the rig's frames, so the probe is connected before cycle 0
-    ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--config", str(cfg),
+    # case 2 (SMC without filter) sits at the 30 A limit much of the time: the saturated flag is exercised
+    ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "2", "--config", str(cfg),
                         "--run-dir", str(tmp_path / "run"), *ctl_z)
     wait_for_record(out, lambda r: r["type"] == "liveliness" and r["key"] == "hil/crane1/alive/control"
                     and "PUT" in r["kind"], timeout=60)
@@ -97,6 +99,9 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
     for col in ("time", "trolley_position", "sway_angle", "sliding", "disturbance_estimate", "current_cmd"):
         got = np.array([row[cols.index(col)] for row in rows])
         assert np.array_equal(got, data[col]), col           # JSON keeps every bit of a float
+    sat = np.array([row[cols.index("saturated")] for row in rows])
+    limit = load_config().controller.current_limit
+    assert np.array_equal(sat, np.abs(data["current_cmd"]) >= limit - 1e-9) and sat.any() and not sat.all()
 
     res = json.loads((tmp_path / "run" / "result.json").read_text())
     assert res["telemetry"]["rows_published"] == 6001 and res["telemetry"]["dropped"] == 0
@@ -111,6 +116,13 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
     assert len(timing) == 6 and timing[-1]["cycle"] == 5999  # one per 1000 cycles (1 s of experiment)
     rig_state = [r["payload"] for r in recs if r["type"] == "sample" and r["key"] == "hil/crane1/rig/state"]
     assert rig_state and max(s["trolley_position"] for s in rig_state) > 1.0
+    # the rig's ground truth is the plant's sway angle: the PSD sample the controller used at that time
+    by_time = {round(t, 6): k for k, t in enumerate(data["time"])}
+    pairs = [(s["sway_angle"], data["sway_angle"][by_time[round(s["t"], 6)]]) for s in rig_state
+             if round(s["t"], 6) in by_time]
+    assert len(pairs) > 10 and max(abs(a - b) for a, b in pairs) < 2e-6       # PSD quantum 1 urad
+    assert max(abs(s["sway_angle"]) for s in rig_state) > 1e-3 and \
+        max(abs(s["sway_angle"] - s["crank_angle"]) for s in rig_state) > 0.1
 
     keyed = {(r["key"], r["payload"].get("process")) for r in recs if r["type"] == "reply"}
     assert keyed == {("hil/crane1/status", "control"), ("hil/crane1/rig/status", "rig")}   # each on its own key
@@ -118,7 +130,7 @@ def test_plain_subscriber_gets_every_cycle_in_order_matching_the_recording(start
     ctl_replies = [r for r in replies if r.get("process") == "control" and "config" in r]
     # answered while waiting for the rig (the test held the rig back until it did)
     assert any(r["state"] == "WAIT_SENSORS" for r in ctl_replies)
-    assert ctl_replies[0]["config"]["control_rate_hz"] == 1000.0 and ctl_replies[0]["case"] == 5
+    assert ctl_replies[0]["config"]["control_rate_hz"] == 1000.0 and ctl_replies[0]["case"] == 2
     live = [(r["key"], "PUT" in r["kind"]) for r in recs if r["type"] == "liveliness"]
     for proc in ("control", "rig"):
         key = f"hil/crane1/alive/{proc}"
