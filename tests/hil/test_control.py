@@ -295,3 +295,31 @@ def test_realtime_at_200_hz_on_every_bus_also_under_emulation(start_process, bus
     disable_commands_at_end(check_recording_complete(tmp_path / "slow", res, data))
     s = rig.summary()
     assert s["last_command_flags"] == 0 and s["state_at_exit"] == "DISABLED"
+
+
+def _rss_kb(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+def test_controller_memory_stays_flat_over_a_long_run(start_process, bus_args, tmp_path):
+    """A 60 s experiment in lockstep: the controller's memory at 15 s and at 55 s of experiment time
+    is the same within 2 MB (its rows are preallocated; recording and telemetry queues are bounded
+    and drained)."""
+    if bus_args[0][1] == "socketcan":
+        pytest.skip("a minute of cycles is too slow under emulation; the memory does not depend on the bus")
+    cfg = write(tmp_path, "long.toml", "[trajectory]\nduration = 60.0\n")
+    rig = start_process("rig", *bus_args[0], "--lockstep", "--config", cfg, "--no-telemetry")
+    ctl = start_process("control", *bus_args[0], "--lockstep", "--config", cfg, "--case", "5",
+                        "--run-dir", str(tmp_path / "long"))
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 15.0, timeout=300)
+    early = _rss_kb(ctl.p.pid)
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 55.0, timeout=300)
+    late = _rss_kb(ctl.p.pid)
+    ctl.p.wait(timeout=120)
+    ctl.stop()
+    rig.stop()
+    assert ctl.p.returncode == 0, ctl.output
+    assert late - early < 2048, (early, late)
