@@ -56,8 +56,8 @@ class Encoder(_Sampled):
         allowed = self.max_speed * frames * self.frame_period + 2 * self.rad_per_count * self.linkage.l1 * 2
         if dx > allowed:
             self.implausible = (f"ENCODER jump of {dx * 1e3:.1f} mm in {frames} frame(s) "
-                                f"({dx / (frames * self.frame_period):.2f} m/s; the trolley cannot exceed "
-                                f"{self.max_speed:g} m/s): a spoofed or corrupted sample")
+                                f"({dx / (frames * self.frame_period):.2f} m/s, beyond safety.max_trolley_speed = "
+                                f"{self.max_speed:g} m/s): a spoofed or corrupted sample, or a trolley out of control")
 
     @property
     def counts(self) -> int:
@@ -91,7 +91,8 @@ class PsdCamera(_Sampled):
         step = abs(f.sway_angle - prev.sway_angle)
         if step > self.max_rate * frames * self.frame_period + 1e-5:
             self.implausible = (f"PSD_ANGLE jump of {math.degrees(step):.3f} deg in {frames} frame(s) "
-                                f"(limit {math.degrees(self.max_rate):g} deg/s): a spoofed or corrupted sample")
+                                f"(beyond safety.max_sway_rate_deg_s = {math.degrees(self.max_rate):g}): "
+                                "a spoofed or corrupted sample, or a load out of control")
 
     @property
     def sway_angle(self) -> float:
