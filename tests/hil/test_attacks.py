@@ -86,6 +86,8 @@ def test_a_spoofer_taking_the_next_counter_cannot_lock_out_the_stop(start_proces
     t0 = spoofer.sent[0]
     after = [(t, on) for t, on in spoofer.encoder if t > t0]
     first_off = next(t for t, on in after if not on)
+    print(f"FIGURE spoofer: drive off {1e3 * (first_off - t0):.1f} ms after the first spoofed frame; "
+          f"rig {s['state_at_exit']}/{s['fault_code']}; controller: {res['result']}")
     assert first_off - t0 < 0.050, first_off - t0
     assert not any(on for t, on in after if t > first_off)   # and it stayed off
 
@@ -119,6 +121,8 @@ def test_junk_datagrams_and_unpackable_frames_crash_neither_process(start_proces
     assert res["complete"] and res["recv_errors"] > 0 and "CanOperationError" in res["last_recv_error"]
     check_recording_complete(tmp_path / "j", res, data)
     assert rig.summary()["recv_errors"] > 0
+    print(f"FIGURE junk: {sent} datagrams sent; recv errors controller {res['recv_errors']}, "
+          f"rig {rig.summary()['recv_errors']}; run {res['result']}, {res['cycles']} cycles")
     # on udp_multicast every DRIVE_CMD comes back to its sender: logged once all the same
     frames = list(can.LogReader(str(tmp_path / "j" / "bus.log")))
     cmds = [m for m in frames if m.arbitration_id == PROTO.drive_cmd_id]

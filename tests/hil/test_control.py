@@ -332,4 +332,5 @@ def test_controller_memory_stays_flat_over_a_long_run(start_process, bus_args, t
     ctl.stop()
     rig.stop()
     assert ctl.p.returncode == 0, ctl.output
+    print(f"FIGURE controller memory: VmRSS {early} kB at 15 s, {late} kB at 55 s")
     assert late - early < 2048, (early, late)

@@ -81,6 +81,7 @@ def test_a_lan_host_cannot_command_the_rig_on_the_default_bus(kind, lan_host, st
     rig.p.wait(timeout=60)
     rig.stop()
     s = rig.summary()
+    print(f"FIGURE isolation {kind}: accepted {s['frames_accepted']}, state at exit {s['state_at_exit']}/{s['fault_code']}")
     if kind == "udp_multicast":
         assert "0.0.0.0" in rig.output                     # the exposure warning was printed
         assert s["frames_accepted"] > 0 and s["last_command_flags"] == 1   # the threat is real:
