@@ -18,6 +18,7 @@ LAN reaches it (hop limit 0 only limits what this host *sends*), and one junk da
 
 Use it as any python-can interface: ``can.Bus(interface="crane_local", channel="crane")``,
 ``python -m can.logger -i crane_local -c crane`` (registered as a ``can.interface`` entry point).
+``HIL_LOCALBUS_DEBUG=1`` prints each bus's send and drop counts when it shuts down.
 """
 from __future__ import annotations
 
