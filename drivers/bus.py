@@ -1,6 +1,6 @@
 """Opening a CAN bus the way python-can's own tools do: -i/-c/-b, python-can's config file and
 CAN_* environment variables. With nothing configured: SocketCAN vcan0 if it exists, else the
-host-local `crane_local` bus (drivers/localbus.py: Unix datagram sockets in a 0700 folder, so only
+host-local `crane_local` bus (drivers/localbus.py: Unix sockets in a 0700 folder, so only
 this user's processes on this host can send or receive; no network socket at all).
 
 udp_multicast stays available as an explicit choice, with hop limit 0 by default; but python-can

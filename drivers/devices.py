@@ -30,6 +30,11 @@ class _Sampled:
         self.last, self.t_last = f, now
         self.frames += 1
 
+    @staticmethod
+    def frames_between(prev, f) -> int:
+        """Frame periods from `prev` to `f`, from their rolling counters (at least 1)."""
+        return (f.counter - prev.counter) & 0xFF or 1
+
 
 class Encoder(_Sampled):
     """The crank encoder. `frame_period` [s] is the rig's ENCODER period (the counter advances one per
@@ -41,20 +46,21 @@ class Encoder(_Sampled):
         self.rad_per_count = 2 * math.pi / (counts_per_rev * gear_ratio)
         self.linkage = linkage
         self.frame_period, self.max_speed = frame_period, max_speed
+        # quantisation slack: two counts, at the largest J of the linkage (J <= 2 l1)
+        self._slack = 2 * self.rad_per_count * 2 * linkage.l1
         self.last: EncoderFrame | None = None
+        self._x_last: float | None = None          # trolley_position of `last` [m]
         self.implausible: str | None = None      # the first implausible jump seen, for the supervisor
 
     def on_frame(self, f: EncoderFrame, now: float) -> None:
-        prev = self.last
+        prev, x0 = self.last, self._x_last
         super().on_frame(f, now)
+        self._x_last = x = self.linkage.position(self.crank_angle)     # eq. (12), once per frame
         if prev is None or self.implausible is not None or math.isinf(self.max_speed):
             return
-        frames = (f.counter - prev.counter) & 0xFF or 1
-        x0 = self.linkage.position(prev.position_counts * self.rad_per_count)
-        dx = abs(self.trolley_position - x0)
-        # two counts of slack: quantisation at either end
-        allowed = self.max_speed * frames * self.frame_period + 2 * self.rad_per_count * self.linkage.l1 * 2
-        if dx > allowed:
+        frames = self.frames_between(prev, f)
+        dx = abs(x - x0)
+        if dx > self.max_speed * frames * self.frame_period + self._slack:
             self.implausible = (f"ENCODER jump of {dx * 1e3:.1f} mm in {frames} frame(s) "
                                 f"({dx / (frames * self.frame_period):.2f} m/s, beyond safety.max_trolley_speed = "
                                 f"{self.max_speed:g} m/s): a spoofed or corrupted sample, or a trolley out of control")
@@ -69,7 +75,8 @@ class Encoder(_Sampled):
 
     @property
     def trolley_position(self) -> float:
-        return self.linkage.position(self.crank_angle)
+        """[m], of the latest frame (eq. 12, computed when it arrived)."""
+        return self._x_last
 
 
 class PsdCamera(_Sampled):
@@ -87,7 +94,7 @@ class PsdCamera(_Sampled):
         super().on_frame(f, now)
         if prev is None or self.implausible is not None or math.isinf(self.max_rate):
             return
-        frames = (f.counter - prev.counter) & 0xFF or 1
+        frames = self.frames_between(prev, f)
         step = abs(f.sway_angle - prev.sway_angle)
         if step > self.max_rate * frames * self.frame_period + 1e-5:
             self.implausible = (f"PSD_ANGLE jump of {math.degrees(step):.3f} deg in {frames} frame(s) "

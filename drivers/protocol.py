@@ -174,6 +174,7 @@ class LinkStats:
     ignored: int = 0                                   # frames with ids that are not ours
     resyncs: int = 0                                   # counter sequences restarted (MAX_GAP rule)
     stops_out_of_turn: int = 0                         # stop commands honoured despite a stale/out-of-sequence counter
+    sequence_breaks: int = 0                           # frames whose counter step was not 1..MAX_GAP (any outcome)
     rejected: dict[str, int] = field(default_factory=lambda: {r.value: 0 for r in Reason})
 
     @property
@@ -269,6 +270,7 @@ class Codec:
         last = self._rx_last.get(can_id)
         step = None if last is None else (counter - last) & 0xFF
         if step is not None and not 1 <= step <= MAX_GAP:
+            self.stats.sequence_breaks += 1
             if type(frame) is DriveCmd and is_stop(frame):
                 self.stats.stops_out_of_turn += 1      # a stop always wins
             elif step == 0:

@@ -365,10 +365,6 @@ class ControlProcess:
         rows = self.rows[: self.cycles]
         return {c: rows[:, j] for j, c in enumerate(COLUMNS)}
 
-    def timing_data(self) -> dict[str, np.ndarray]:
-        t = self.timing[: self.cycles]
-        return {c: t[:, j] for j, c in enumerate(TIMING_COLUMNS)}
-
     def timing_window(self, k0: int, k1: int) -> dict:
         """Timing figures of cycles k0..k1-1 (telemetry's once-a-second message)."""
         t = self.timing[k0:k1]

@@ -20,7 +20,7 @@ import can
 
 from controller.errors import require
 from drivers.bus import ReceiveErrors
-from drivers.protocol import Codec, DriveCmd, FaultCode, PsdStatus, Reason, Rejection, RigState
+from drivers.protocol import Codec, DriveCmd, FaultCode, PsdStatus, Rejection, RigState
 from hil.config import ExperimentConfig
 from hil.realtime import apply_realtime, restore_realtime, wait_until
 from virtual_rig.drive import DriveModel
@@ -63,7 +63,7 @@ class RigProcess:
         self.encoder_frames = 0
         self.send_errors = 0
         self._injected = False
-        self._rx = ReceiveErrors(bus)
+        self._rx = ReceiveErrors(bus)       # recv never raises: errors counted (drivers/bus.py)
         self.t_enable: float | None = None   # wall time of the first ENABLE (real-time)
         self.last_flags: int | None = None    # DriveFlags of the last valid DRIVE_CMD
         self.state_at_exit: str | None = None
@@ -113,27 +113,19 @@ class RigProcess:
                                                 self.drive.current, self.codec.stats.rejected_total))
 
     # -- frames in -----------------------------------------------------------
-    def _recv(self, timeout: float):
-        return self._rx.recv(timeout)     # never raises: errors counted (drivers/bus.py)
-
     def _on_frame(self, msg: can.Message, now: float):
-        out_of_turn = self.codec.stats.stops_out_of_turn
+        breaks = self.codec.stats.sequence_breaks      # the rig's codec decodes DRIVE_CMD only
         f = self.codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame)
         enabled = self.drive.state == RigState.ENABLED
-        if isinstance(f, Rejection):
-            if enabled and f.can_id == self.exp.protocol.drive_cmd_id \
-                    and f.reason in (Reason.STALE_COUNTER, Reason.OUT_OF_SEQUENCE):
-                self.drive.fault(FaultCode.COUNTER_CONFLICT)   # two senders on DRIVE_CMD: stop, latched
-            return f
         if isinstance(f, DriveCmd):
-            was = self.drive.state
             self.last_flags = f.flags
-            self.drive.on_command(f.current_cmd, f.flags, f.counter, now)
-            if enabled and self.codec.stats.stops_out_of_turn != out_of_turn:
-                self.drive.fault(FaultCode.COUNTER_CONFLICT)   # the stop was applied; now latch
-            if self.drive.state == RigState.ENABLED and was != RigState.ENABLED and self.t_enable is None:
+            self.drive.on_command(f.current_cmd, f.flags, f.counter, now)   # a stop in it applies first
+            if self.drive.state == RigState.ENABLED and not enabled and self.t_enable is None:
                 self.t_enable = now
                 self.plant.state.t = 0.0      # scenario times count from the first ENABLE
+        if enabled and self.codec.stats.sequence_breaks != breaks:
+            self.drive.fault(FaultCode.COUNTER_CONFLICT)   # two senders on DRIVE_CMD: latched
+        if isinstance(f, (DriveCmd, Rejection)):
             return f
         return None
 
@@ -191,7 +183,7 @@ class RigProcess:
                 self._send_encoder()
                 self._send_status()
                 next_hello = now + self.run_cfg.handshake_period_s
-            msg = self._recv(0.02)
+            msg = self._rx.recv(0.02)
             if msg is None:
                 continue
             f = self._on_frame(msg, time.monotonic())
@@ -223,7 +215,7 @@ class RigProcess:
             if now - deadline > period:
                 self.overruns += 1
             for _ in range(2000):                       # drain, bounded so a flood cannot stall us
-                msg = self._recv(0.0)
+                msg = self._rx.recv(0.0)
                 if msg is None:
                     break
                 self._on_frame(msg, now)
