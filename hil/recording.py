@@ -17,12 +17,19 @@ from hil.offcycle import BoundedWorker
 
 
 class BusLog:
-    """Writes frames to a candump .log file from its own thread."""
+    """Writes frames to a candump .log file from its own thread, flushed after every batch (every
+    few ms), so a kill -9 leaves whole lines that can.LogReader reads to the end."""
 
     def __init__(self, path: Path, channel: str = "can0"):
         self.path = Path(path)
         self._writer = can.CanutilsLogWriter(str(self.path), channel=channel)
-        self.worker = BoundedWorker("bus-log", self._writer.on_message_received, maxsize=200_000)
+        self.worker = BoundedWorker("bus-log", self._writer.on_message_received, maxsize=200_000,
+                                    batch=self._write)
+
+    def _write(self, msgs: list) -> None:
+        for m in msgs:
+            self._writer.on_message_received(m)
+        self._writer.file.flush()
 
     def offer(self, msg: can.Message) -> None:
         self.worker.offer(msg)

@@ -113,3 +113,17 @@ def test_a_failing_bus_log_stops_the_run_too(tmp_path):
     assert proc.recording_error and proc.recording_error.startswith("writing bus.log: 1 write error")
     s.close()
     log.worker.close()
+
+
+def test_bus_log_on_disk_is_whole_lines_while_the_run_goes(tmp_path):
+    """What a kill -9 would leave: every frame offered so far, in whole lines LogReader reads."""
+    log = BusLog(tmp_path / "bus.log")
+    try:
+        for i in range(500):
+            log.offer(can.Message(arbitration_id=0x120, data=bytes(8), is_extended_id=False, timestamp=1.0 + i))
+        time.sleep(0.2)                                     # no close: as the process is when killed
+        text = (tmp_path / "bus.log").read_text()
+        assert text.endswith("\n")
+        assert len(list(can.LogReader(str(tmp_path / "bus.log")))) == 500
+    finally:
+        log.close()
