@@ -42,6 +42,7 @@ _MAGIC, _VERSION = b"CL", 1
 _EXT, _RTR, _ERR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
 _instances = itertools.count()
 MAX_SEND_WAIT_S = 1.0
+RELIST_S = 0.25
 
 
 def bus_root() -> str:
@@ -126,6 +127,7 @@ class LocalBus(can.BusABC):
         self._conns: dict[str, socket.socket] = {}   # peer name (or "in-<fd>" for accepted) -> connection
         self._peer_gone: set[str] = set()             # peers that cannot take frames any more
         self._dir_mtime = -1
+        self._next_list = 0.0
         self._own: list[can.Message] = []
         self.tx_frames = 0
         self.tx_dropped = 0       # frame copies a peer could not take (its buffer full: it is stalled)
@@ -140,9 +142,12 @@ class LocalBus(can.BusABC):
             mtime = os.stat(self.dir).st_mtime_ns
         except OSError:
             return
-        if mtime == self._dir_mtime:
+        now = time.monotonic()
+        # the folder's mtime says when a peer came or went; it has coarse (timer-tick) resolution,
+        # so the folder is listed again every RELIST_S s in any case
+        if mtime == self._dir_mtime and now < self._next_list:
             return
-        self._dir_mtime = mtime
+        self._dir_mtime, self._next_list = mtime, now + RELIST_S
         try:
             names = sorted(n for n in os.listdir(self.dir) if n.endswith(".sock") and n < self.name)
         except OSError:

@@ -137,7 +137,8 @@ def test_fault_reset_recovers_a_latched_fault_in_real_time(start_process, bus_ar
     and refused without it."""
     realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT + "[trajectory]\nduration = 6.0\n")
-    rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG, "--inject-fault-at", "0.5")
+    # early, so the trolley has hardly moved when the next run starts from where it stopped
+    rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG, "--inject-fault-at", "0.1")
     runs = {}
     for tag, extra in (("first", ()), ("no-reset", ()), ("reset", ("--fault-reset",))):
         ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / tag),
