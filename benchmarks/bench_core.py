@@ -12,7 +12,7 @@ from pathlib import Path
 
 import cantools
 
-from drivers.protocol import Codec
+from drivers.protocol_v1.codec import Codec
 from hil.config import load_config
 from hil.simulate import run_offline
 from virtual_rig.plant import CranePlant, RigParams

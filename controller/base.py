@@ -16,8 +16,8 @@ from controller.trajectory import Reference
 
 @dataclass(frozen=True)
 class Measurement:
-    encoder_counts: int   # absolute motor-shaft position [counts]
-    sway_angle: float     # PSD angle [rad]
+    crank_angle: float    # q, absolute crank angle [rad] (the device backend converts its counts)
+    sway_angle: float     # theta, PSD angle [rad]
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,6 @@ class ControllerBase:
         self.cfg = cfg
         n = cfg.nominal
         self.linkage = Linkage(n.l1, n.l2)
-        self.rad_per_count = 2.0 * math.pi / (n.counts_per_rev * n.gear_ratio)
         self.reset()
 
     def reset(self) -> None:
@@ -58,8 +57,8 @@ class ControllerBase:
         self._rate_alpha = 0.0
 
     def _estimate(self, m: Measurement, dt: float):
-        """Crank angle, J, x, x_dot, crank rate, theta, theta_dot from raw sensors."""
-        q = m.encoder_counts * self.rad_per_count
+        """Crank angle, J, x, x_dot, crank rate, theta, theta_dot from the measurements."""
+        q = m.crank_angle
         x, jac = self.linkage.position_and_jacobian(q)
         th = m.sway_angle
         if self._first:

@@ -33,16 +33,12 @@ class NominalParams:
     torque_gear_ratio: float = 1 / 50  # G_r of eqs. (9), (22): crank torque per motor torque as the paper uses it
     l1: float = 0.77                  # [m]
     l2: float = 0.8                   # [m]
-    counts_per_rev: int = 16384       # encoder counts per motor revolution
-    gear_ratio: float = 50.0          # motor turns per crank turn (encoder scaling)
 
     def __post_init__(self) -> None:
         _positive(self, "trolley_mass", "load_mass", "gravity", "rope_length", "inertia", "torque_constant",
-                  "torque_gear_ratio", "l1", "l2", "gear_ratio")
+                  "torque_gear_ratio", "l1", "l2")
         _non_negative(self, "trolley_damping")
         require(self.l2 > self.l1, "l2", self.l2, f"must be > l1 = {self.l1} m")
-        require(isinstance(self.counts_per_rev, int) and self.counts_per_rev > 0, "counts_per_rev",
-                self.counts_per_rev, "must be a positive integer")
 
     @property
     def torque_per_amp(self) -> float:

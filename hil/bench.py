@@ -25,7 +25,7 @@ from controller.cases import CASES, make_controller
 from controller.trajectory import Trajectory
 from hil.config import ExperimentConfig, RealtimeConfig
 from virtual_rig.plant import CranePlant
-from virtual_rig.sensors import PsdCamera, encoder_counts
+from virtual_rig.sensors import PsdCamera, measured_crank_angle
 
 
 def _q(a, qs=(50, 99, 99.9, 100)) -> dict:
@@ -45,7 +45,7 @@ def step_cost(exp: ExperimentConfig) -> dict:
         dt, st, cost = exp.dt, plant.state, []
         for k in range(exp.n_steps + 1):
             camera.update(k * dt, st.theta)
-            m = Measurement(encoder_counts(exp.encoder, st.q), camera.latest.angle_urad * 1e-6)
+            m = Measurement(measured_crank_angle(exp.encoder, st.q), camera.latest.angle_urad * 1e-6)
             ref = traj.sample(k * dt)
             t0 = time.perf_counter_ns()
             o = ctrl.step(m, ref, dt)

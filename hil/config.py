@@ -14,7 +14,8 @@ from pathlib import Path
 from controller.config import ControllerConfig, TrajectoryConfig
 from controller.errors import ConfigError, require
 from controller.linkage import Linkage
-from drivers.protocol import ProtocolConfig
+from drivers.device_config import DeviceConfig
+from drivers.protocol_v1.codec import ProtocolConfig
 from virtual_rig.drive import DriveConfig
 from virtual_rig.plant import DisturbanceConfig, RigParams
 from virtual_rig.scenarios import scenario_overrides
@@ -129,6 +130,7 @@ class ExperimentConfig:
     telemetry: TelemetryConfig = TelemetryConfig()
     protocol: ProtocolConfig = ProtocolConfig()    # CAN identifiers of protocol v1 (docs/protocol.md)
     drive: DriveConfig = DriveConfig()             # the virtual rig's servo drive (virtual_rig/drive.py)
+    device: DeviceConfig = DeviceConfig()          # which device backends the controller talks to (drivers/device.py)
 
     def __post_init__(self) -> None:
         require(100.0 <= self.control_rate_hz <= 10000.0, "control_rate_hz", self.control_rate_hz,
@@ -148,10 +150,6 @@ class ExperimentConfig:
                 f"and the linkage's range ({lk.x_min:.3f}, {lk.x_max:.3f}) m")
         require(abs(tr.start_position - rig.initial_position) < 1e-3, "trajectory.start_position",
                 tr.start_position, f"must equal rig.initial_position = {rig.initial_position} m")
-        require(self.encoder.counts_per_rev == self.controller.nominal.counts_per_rev
-                and self.encoder.gear_ratio == self.controller.nominal.gear_ratio,
-                "encoder.counts_per_rev/gear_ratio", (self.encoder.counts_per_rev, self.encoder.gear_ratio),
-                "must match controller.nominal.counts_per_rev/gear_ratio (both sides scale the same counts)")
 
         slowest = min(self.encoder.rate_hz, self.psd.rate_hz)
         require(self.safety.sensor_timeout_periods / self.control_rate_hz > 1.0 / slowest,

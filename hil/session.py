@@ -23,7 +23,7 @@ from pathlib import Path
 import can
 
 from controller.errors import ConfigError
-from drivers.devices import RigLink
+from drivers.device import open_devices
 from hil.config import ExperimentConfig, to_dict, to_toml
 from hil.control import ControlProcess, ControlRunConfig
 from hil.realtime import apply_realtime, background_thread, restore_realtime
@@ -127,6 +127,20 @@ class TelemetryObserver:
         self.tel.event(kind, text, state=proc.state if proc else None, cycle=proc.k if proc else None)
 
 
+def device_totals(dev: dict) -> dict:
+    """Frame counts summed over the backends (each backend's own figures stay under "devices")."""
+    rejected: dict[str, int] = {}
+    out = {"frames_accepted": 0, "frames_lost": 0, "frames_resynced": 0, "foreign_drive_cmds": 0}
+    for st in dev.values():
+        if not isinstance(st, dict):
+            continue
+        for k, v in st.get("frames_rejected", {}).items():
+            rejected[k] = rejected.get(k, 0) + v
+        for k in out:
+            out[k] += st.get(k, 0)
+    return {**out, "frames_rejected": rejected}
+
+
 def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, run_dir: Path,
                 out=print, progress: bool = True, channel: str = "can0") -> int:
     """Run one experiment on `bus`; always writes `run_dir` (created by the caller, or here);
@@ -143,7 +157,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         log = BusLog(run_dir / "bus.log", channel=channel)
     except OSError as exc:
         raise ConfigError(f"run folder {run_dir}: cannot create the recording ({exc})") from None
-    link = RigLink(TappedBus(bus, log), exp.protocol)
+    devices = open_devices(TappedBus(bus, log), exp, run.lockstep)
     proc_ref: list = []
     tel = observer = None
     if exp.telemetry.enabled:
@@ -160,7 +174,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
             out(f"telemetry: Zenoh {exp.telemetry.mode} on {exp.telemetry.listen or exp.telemetry.config_file}, "
                 f"keys {exp.telemetry.key('**')}; watch with: hil watch")
         observer = TelemetryObserver(tel, proc_ref, round(exp.telemetry.timing_period_s * exp.control_rate_hz))
-    proc = ControlProcess(exp, run, link, observer=observer)
+    proc = ControlProcess(exp, run, devices, observer=observer)
     proc_ref.append(proc)
     csvs.start(proc, log)
 
@@ -194,17 +208,17 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
     csv_stats = csvs.close()
     recording = log.close()
     telemetry = tel.close() if tel is not None else {"active": False, "error": "disabled (telemetry.enabled = false)"}
-    st = link.codec.stats
+    dev = devices.stats()
+    totals = device_totals(dev)
     timing = proc.timing_summary()
     timing["wall_s"] = round(wall, 3)
     result = {
         "case": run.case, "result": reason, "complete": complete, "cycles": proc.cycles,
         "expected_cycles": exp.n_steps + 1, "timing": timing,
-        "frames_accepted": st.accepted, "frames_rejected": dict(st.rejected), "frames_lost": st.lost,
-        "frames_ignored": st.ignored, "send_errors": link.send_errors, "saturated_cycles": proc.saturated,
-        "bus_tx_dropped": getattr(bus, "tx_dropped", None),
-        "recv_errors": link.recv_errors, "last_recv_error": link.last_recv_error,
-        "foreign_drive_cmds": link.foreign_drive_cmds, "frames_resynced": st.resyncs,
+        **totals, "frames_ignored": dev["frames_ignored"], "send_errors": dev["send_errors"],
+        "saturated_cycles": proc.saturated, "bus_tx_dropped": getattr(bus, "tx_dropped", None),
+        "recv_errors": dev["recv_errors"], "last_recv_error": dev["last_recv_error"],
+        "devices": {k: v for k, v in dev.items() if isinstance(v, dict)},
         "csv": csv_stats, "bus_log": recording, "telemetry": telemetry,
         "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
         "events": proc.events,

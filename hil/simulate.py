@@ -13,11 +13,11 @@ import numpy as np
 from controller.base import Measurement
 from controller.cases import make_controller
 from controller.trajectory import Trajectory
-from drivers.protocol import quantise_current
+from drivers.protocol_v1.codec import quantise_current
 from hil.config import ExperimentConfig
 from hil.metrics import Metrics, compute_metrics
 from virtual_rig.plant import CranePlant
-from virtual_rig.sensors import PsdCamera, encoder_counts
+from virtual_rig.sensors import PsdCamera, measured_crank_angle
 
 # Recorded columns: one name per concept, shared with the CSV, the bus recording and telemetry.
 COLUMNS = ("time", "trolley_position", "trolley_position_cmd", "position_error", "trolley_velocity",
@@ -42,7 +42,7 @@ def run_offline(cfg: ExperimentConfig, case: int) -> RunResult:
     for k in range(n + 1):
         t = k * dt
         camera.update(t, st.theta)
-        m = Measurement(encoder_counts(enc, st.q), camera.latest.angle_urad * 1e-6)
+        m = Measurement(measured_crank_angle(enc, st.q), camera.latest.angle_urad * 1e-6)
         ref = traj.sample(t)
         out = ctrl.step(m, ref, dt)
         rows[k] = (t, out.trolley_position, ref.position, out.position_error, out.trolley_velocity,

@@ -31,7 +31,7 @@ import math
 from dataclasses import dataclass
 
 from controller.errors import require
-from drivers.protocol import DriveFlags, EncoderStatus, FaultCode, RigState
+from drivers.protocol_v1.codec import DriveFlags, EncoderStatus, FaultCode, RigState
 
 
 @dataclass(frozen=True)

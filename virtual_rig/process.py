@@ -20,7 +20,7 @@ import can
 
 from controller.errors import require
 from drivers.bus import ReceiveErrors
-from drivers.protocol import Codec, DriveCmd, FaultCode, PsdStatus, Rejection, RigState
+from drivers.protocol_v1.codec import Codec, DriveCmd, FaultCode, PsdStatus, Rejection, RigState
 from hil.config import ExperimentConfig
 from hil.realtime import apply_realtime, restore_realtime, wait_until
 from virtual_rig.drive import DriveModel

@@ -11,6 +11,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from controller.errors import require
+from drivers.device import rad_per_count
 
 
 @dataclass(frozen=True)
@@ -27,13 +28,18 @@ class EncoderConfig:
 
     @property
     def rad_per_count(self) -> float:
-        """Crank angle per encoder count [rad]."""
-        return 2.0 * math.pi / (self.counts_per_rev * self.gear_ratio)
+        """Crank angle per encoder count [rad] (drivers/device.py: the one conversion)."""
+        return rad_per_count(self.counts_per_rev, self.gear_ratio)
 
 
 def encoder_counts(cfg: EncoderConfig, crank_angle: float) -> int:
     """Absolute motor-shaft position in counts; 0 counts is crank angle 0 (eq. 12)."""
     return math.floor(crank_angle / cfg.rad_per_count + 0.5)
+
+
+def measured_crank_angle(cfg: EncoderConfig, crank_angle: float) -> float:
+    """The crank angle a device backend reports for `crank_angle` [rad]: quantised to whole counts."""
+    return encoder_counts(cfg, crank_angle) * cfg.rad_per_count
 
 
 @dataclass(frozen=True)

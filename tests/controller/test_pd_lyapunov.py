@@ -9,7 +9,7 @@ from controller.config import ControllerConfig
 from controller.trajectory import Reference
 
 CFG = ControllerConfig()
-RAD_PER_COUNT = 2 * math.pi / (CFG.nominal.counts_per_rev * CFG.nominal.gear_ratio)
+RAD_PER_COUNT = 2 * math.pi / (16384 * 50)      # the default encoder: measurements come quantised
 
 
 def test_pd_law_on_hand_computed_inputs():
@@ -18,7 +18,7 @@ def test_pd_law_on_hand_computed_inputs():
     q = cnt * RAD_PER_COUNT
     x, J = c.linkage.position(q), c.linkage.jacobian(q)
     ref = Reference(x + 0.02, 0.0, 0.05, 0.0, 0.0)
-    out = c.step(Measurement(cnt, 0.01), ref, 1e-3)
+    out = c.step(Measurement(q, 0.01), ref, 1e-3)
     g = CFG.pd
     acc = 0.05 - g.k_p * (-0.02) - g.k_d * (0.0 - g.k_theta * math.sin(0.01))
     assert out.accel_ref == pytest.approx(acc, rel=1e-9)

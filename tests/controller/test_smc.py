@@ -13,16 +13,19 @@ CFG = ControllerConfig()
 N = CFG.nominal
 
 
-def counts_for(q):
-    return round(q / (2 * math.pi / (N.counts_per_rev * N.gear_ratio)))
+RAD_PER_COUNT = 2 * math.pi / (16384 * 50)      # the default encoder: measurements come quantised
+
+
+def quantised(q):
+    return round(q / RAD_PER_COUNT) * RAD_PER_COUNT
 
 
 def test_sliding_law_on_hand_computed_inputs():
     c = AntiSwaySMC(CFG)
-    q = counts_for(0.5) * (2 * math.pi / (N.counts_per_rev * N.gear_ratio))
+    q = quantised(0.5)
     x, J = c.linkage.position(q), c.linkage.jacobian(q)
     ref = Reference(position=x - 0.01, velocity=0.0, acceleration=0.1, sway=0.002, sway_rate=0.0)
-    out = c.step(Measurement(counts_for(0.5), 0.005), ref, 0.001)
+    out = c.step(Measurement(quantised(0.5), 0.005), ref, 0.001)
     g = CFG.smc
     e, eth = 0.01, 0.003
     s = g.c_x * e + 0.0 + g.k_i * e * 0.001 - g.c_theta * eth          # first step: velocity estimate 0
@@ -37,7 +40,7 @@ def test_sliding_law_on_hand_computed_inputs():
 def test_case2_doubles_the_switching_gain_only():
     c1, c2 = make_controller(1), make_controller(2)
     ref = Reference(0.4, 0, 0, 0, 0)
-    m = Measurement(counts_for(0.3), 0.0)
+    m = Measurement(quantised(0.3), 0.0)
     a1, a2 = c1.step(m, ref, 1e-3), c2.step(m, ref, 1e-3)
     s = a1.sliding
     assert a2.sliding == s
@@ -47,7 +50,7 @@ def test_case2_doubles_the_switching_gain_only():
 
 def test_current_saturates_at_the_limit():
     c = AntiSwaySMC(ControllerConfig(current_limit=5.0))
-    out = c.step(Measurement(counts_for(0.3), 0.0), Reference(1.0, 0, 0, 0, 0), 1e-3)
+    out = c.step(Measurement(quantised(0.3), 0.0), Reference(1.0, 0, 0, 0, 0), 1e-3)
     assert out.current_cmd == 5.0 and out.saturated
 
 
@@ -80,7 +83,7 @@ def test_unknown_case_and_bad_gain_are_refused():
 def test_reset_restores_initial_behaviour():
     c = make_controller(5)
     ref = Reference(0.35, 0.0, 0.0, 0.0, 0.0)
-    seq = [Measurement(counts_for(0.1 + 1e-4 * k), 1e-4 * k) for k in range(50)]
+    seq = [Measurement(quantised(0.1 + 1e-4 * k), 1e-4 * k) for k in range(50)]
     first = [c.step(m, ref, 1e-3) for m in seq]
     c.reset()
     second = [c.step(m, ref, 1e-3) for m in seq]

@@ -4,8 +4,8 @@ import pytest
 
 from controller.errors import ConfigError
 from drivers.bus import BusConfig, open_bus, resolve, vcan0_present
-from drivers.devices import RigLink
-from drivers.protocol import Codec, EncoderFrame
+from tests.helpers import RawLink
+from drivers.protocol_v1.codec import Codec, EncoderFrame
 
 
 def test_default_is_vcan0_or_the_host_local_bus(monkeypatch):
@@ -41,7 +41,7 @@ def test_unknown_interface_names_it():
 def test_codec_over_a_real_bus(test_bus, bus_args):
     other = open_bus(bus_args[1])
     try:
-        link = RigLink(other)
+        link = RawLink(other)
         codec = Codec()
         for k in range(20):
             cid, data = codec.encode_encoder(1000 + k, 1, k)
@@ -55,6 +55,6 @@ def test_codec_over_a_real_bus(test_bus, bus_args):
                 got.append(f.position_counts)
         assert got == list(range(1000, 1020))
         assert link.codec.stats.lost == 0 and link.codec.stats.rejected_total == 0
-        assert link.encoder.counts == 1019
+        assert link.encoder.last.position_counts == 1019
     finally:
         other.shutdown()

@@ -4,7 +4,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pathlib import Path
 
-from drivers.protocol import (Codec, DriveCmd, EncoderFrame, EncoderStatus, ProtocolConfig, PsdFrame, PsdStatus, Reason,
+from drivers.protocol_v1.codec import (Codec, DriveCmd, EncoderFrame, EncoderStatus, ProtocolConfig, PsdFrame, PsdStatus, Reason,
                               Rejection, RigStatusFrame, crc8, frame_crc)
 from controller.errors import ConfigError
 
@@ -107,7 +107,7 @@ def _drive_frames(n: int, flags: int = 1) -> list[bytes]:
 
 
 def test_replayed_old_frame_is_rejected_out_of_sequence_and_a_restarted_sender_is_followed():
-    from drivers.protocol import MAX_GAP, RESYNC_AFTER
+    from drivers.protocol_v1.codec import MAX_GAP, RESYNC_AFTER
     rx = Codec(role="rig")
     frames = _drive_frames(301)
     for d in frames[:100]:

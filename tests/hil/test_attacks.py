@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from drivers.bus import open_bus
-from drivers.protocol import Codec, DriveFlags, EncoderStatus
+from drivers.protocol_v1.codec import Codec, DriveFlags, EncoderStatus
 from hil.report import read_csv
 from tests.conftest import progress_time
 from tests.hil.test_control import (PROTO, RIG_WATCHDOG, TOLERANT, check_recording_complete, disable_commands_at_end,

@@ -8,7 +8,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.protocol import DriveFlags, ProtocolConfig
+from drivers.protocol_v1.codec import DriveFlags, ProtocolConfig
 from hil.config import load_config
 from hil.report import read_csv
 from hil.simulate import run_offline

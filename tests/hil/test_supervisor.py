@@ -1,13 +1,14 @@
-"""The safety supervisor (ControlProcess._check) without processes: frames are fed to the real
-drivers through the codec, and each check must stop the run with a reason that names it."""
+"""The safety supervisor through the protocol v1 backend, without processes: frames are fed to the
+real device backend through the codec, and each check must stop the run with a reason that names it.
+(tests/hil/test_supervisor_pure.py checks the supervisor on hand-made Readings.)"""
 import math
 
 import can
 import pytest
 
 from controller.linkage import Linkage
-from drivers.devices import RigLink
-from drivers.protocol import Codec, EncoderStatus, PsdStatus, RigState
+from drivers.device import open_devices
+from drivers.protocol_v1.codec import Codec, EncoderStatus, PsdStatus, RigState
 from hil.config import load_config
 from hil.control import ControlProcess, ControlRunConfig, StopRun
 
@@ -18,16 +19,16 @@ class Rig:
     """Plays the rig: encodes frames with its own codec and hands them to the controller's link."""
 
     def __init__(self, proc: ControlProcess):
-        self.proc, self.link = proc, proc.link
+        self.proc, self.devices = proc, proc.devices
         self.codec = Codec(proc.exp.protocol)
         n = proc.exp.controller.nominal
-        self.rad_per_count = 2 * math.pi / (n.counts_per_rev * n.gear_ratio)
+        self.rad_per_count = proc.exp.encoder.rad_per_count
         self.linkage = Linkage(n.l1, n.l2)
         self.t = 0.0
 
     def _feed(self, enc, now=None):
         cid, data = enc
-        self.link.handle(can.Message(arbitration_id=cid, data=data, is_extended_id=False), self.t if now is None else now)
+        self.devices.handle(can.Message(arbitration_id=cid, data=data, is_extended_id=False), self.t if now is None else now)
 
     def counts_at(self, x: float) -> int:
         lo, hi = -1.5, 1.5          # bisection on eq. (12): x is monotonic in q
@@ -59,7 +60,8 @@ def make(toml: str = "", lockstep: bool = False, x0: float = 0.5, deg0: float = 
         p = Path(d) / "c.toml"
         p.write_text(toml)
         exp = load_config(p)
-    proc = ControlProcess(exp, ControlRunConfig(case=5, lockstep=lockstep), RigLink(can.Bus(interface="virtual"), exp.protocol))
+    proc = ControlProcess(exp, ControlRunConfig(case=5, lockstep=lockstep),
+                          open_devices(can.Bus(interface="virtual"), exp, lockstep))
     proc.k = 0          # as in RUNNING, after the first cycle
     rig = Rig(proc)
     rig.status()
@@ -171,6 +173,7 @@ def test_encoder_moving_at_plausible_speed_after_lost_frames_passes():
 def test_sway_angle_jump_stops_the_run():
     proc, rig = make()
     rig.cycle(deg=1.0)
+    check(proc, rig)                                   # the loop checks every cycle
     rig.cycle(deg=3.0)                                 # 2 deg in 1 ms = 2000 deg/s
     stops(proc, rig, "PSD_ANGLE jump")
 
@@ -197,7 +200,7 @@ def test_a_restarted_rig_stops_the_run():
 def test_a_second_sender_on_drive_cmd_stops_the_run():
     proc, rig = make()
     cid, data = Codec().encode_drive_cmd(30.0, 1, 0)
-    proc.link.handle(can.Message(arbitration_id=cid, data=data, is_extended_id=False), rig.t)
+    proc.devices.handle(can.Message(arbitration_id=cid, data=data, is_extended_id=False), rig.t)
     stops(proc, rig, "second sender on DRIVE_CMD 0x110")
 
 

@@ -20,7 +20,7 @@ ATTACK = r"""
 import socket, sys, time
 import can
 from can.interfaces.udp_multicast.utils import pack_message
-from drivers.protocol import Codec, DriveFlags
+from drivers.protocol_v1.codec import Codec, DriveFlags
 target, group, ports = sys.argv[1], sys.argv[2], [int(p) for p in sys.argv[3].split(",")]
 codec = Codec()
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -3,7 +3,7 @@ travel limits, and the quick-stop ramp + holding brake, tested against the physi
 import dataclasses
 import math
 
-from drivers.protocol import DriveFlags, FaultCode, RigState
+from drivers.protocol_v1.codec import DriveFlags, FaultCode, RigState
 from hil.config import load_config
 from virtual_rig.drive import DriveConfig, DriveModel
 from virtual_rig.plant import CranePlant

@@ -5,9 +5,8 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.devices import RigLink
-from drivers.protocol import DriveFlags, EncoderStatus
-from tests.helpers import ENABLE, lockstep_exchange, wait_for
+from drivers.protocol_v1.codec import DriveFlags, EncoderStatus
+from tests.helpers import ENABLE, RawLink, lockstep_exchange, wait_for
 
 
 NO_RT = Path(__file__).with_name("no_realtime.toml")
@@ -25,12 +24,12 @@ def first_contact(link, timeout=60.0):
     drive enables only on an edge (a disabled command, then ENABLE)."""
     assert wait_for(lambda: link.encoder.last is not None and link.psd.last is not None, timeout, link), \
         "the rig never sent ENCODER and PSD_ANGLE"
-    link.drive.command(0.0, 0, 0)
+    link.command(0.0, 0, 0)
 
 
 def lockstep_run(start_process, bus_args, test_bus, steps=300, current=10.0):
     rig = start_rig(start_process, bus_args, "--lockstep", "--scenario", "nominal")
-    link = RigLink(test_bus)
+    link = RawLink(test_bus)
     first_contact(link)
     trace = []
     for k in range(steps):
@@ -57,18 +56,18 @@ def test_watchdog_trips_and_latches_until_fault_reset(start_process, bus_args, t
     # Under emulation (the VM lane) this test's own 1 kHz sender is too slow for a 20 ms watchdog.
     wd = 0.200 if bus_args[0][1] == "socketcan" else 0.020
     rig = start_rig(start_process, bus_args, "--watchdog-ms", str(wd * 1000))
-    link = RigLink(test_bus)
+    link = RawLink(test_bus)
     first_contact(link)
     # keep it enabled for a while at 1 kHz-ish, then go silent
     t_end = time.monotonic() + 0.5
     k = 0
     while time.monotonic() < t_end:
-        link.drive.command(0.5, ENABLE, k)
+        link.command(0.5, ENABLE, k)
         k += 1
         link.poll(time.monotonic(), timeout=0.001)
-    assert link.drive.enabled
+    assert link.enabled
     t_last = time.monotonic()
-    assert wait_for(lambda: link.drive.fault, 5.0, link, step=0.0005)
+    assert wait_for(lambda: link.fault, 5.0, link, step=0.0005)
     tripped_seen = link.encoder.t_last
     assert link.encoder.last.status & EncoderStatus.WATCHDOG_TRIPPED
     # the ENCODER frame that first shows the fault came within watchdog + 5 ms (+ one frame period),
@@ -78,19 +77,19 @@ def test_watchdog_trips_and_latches_until_fault_reset(start_process, bus_args, t
     assert tripped_seen - t_last < wd + 0.005 + 0.002 + slack
     # enabling again without FAULT_RESET does nothing
     for j in range(20):
-        link.drive.command(0.5, ENABLE, k + j)
+        link.command(0.5, ENABLE, k + j)
         link.poll(time.monotonic(), timeout=0.002)
-    assert link.drive.fault and not link.drive.enabled
-    link.drive.command(0.0, int(DriveFlags.FAULT_RESET), k + 30)
-    assert wait_for(lambda: not link.drive.fault, 2.0, link)
-    link.drive.command(0.0, 0, k + 31)
+    assert link.fault and not link.enabled
+    link.command(0.0, int(DriveFlags.FAULT_RESET), k + 30)
+    assert wait_for(lambda: not link.fault, 2.0, link)
+    link.command(0.0, 0, k + 31)
     rig.stop()
     assert rig.p.returncode == 0
 
 
 def test_quick_stop_disables_at_once(start_process, bus_args, test_bus):
     rig = start_rig(start_process, bus_args, "--lockstep")
-    link = RigLink(test_bus)
+    link = RawLink(test_bus)
     first_contact(link)
     for k in range(50):
         f = lockstep_exchange(link, 5.0, ENABLE, k)
@@ -105,7 +104,7 @@ def test_quick_stop_disables_at_once(start_process, bus_args, test_bus):
 def test_junk_flood_does_not_stop_the_rig_serving_a_valid_controller(start_process, bus_args, test_bus):
     import random
     rig = start_rig(start_process, bus_args, "--lockstep")
-    link = RigLink(test_bus)
+    link = RawLink(test_bus)
     first_contact(link)
     rnd = random.Random(5)
     junk = 0
@@ -139,12 +138,12 @@ def test_realtime_encoder_rate_within_one_percent(start_process, bus_args, test_
 def test_realtime_rig_stays_at_rest_until_the_first_enable(start_process, bus_args, test_bus):
     """The paper scenario's drag torque starts 1 s after ENABLE; before any ENABLE nothing moves."""
     rig = start_rig(start_process, bus_args)
-    link = RigLink(test_bus)
+    link = RawLink(test_bus)
     first_contact(link)
-    first = link.encoder.counts
+    first = link.encoder.last.position_counts
     wait_for(lambda: False, 2.0, link)                # 2 s of frames, past the disturbance's start
-    assert link.encoder.frames > 100 and link.encoder.counts == first
-    assert abs(link.psd.sway_angle) < 1e-6
+    assert link.encoder.frames > 100 and link.encoder.last.position_counts == first
+    assert abs(link.psd.last.sway_angle) < 1e-6
     rig.stop()
 
 
@@ -164,7 +163,7 @@ def test_rig_memory_stays_flat_over_a_long_lockstep_run(start_process, bus_args,
     if bus_args[0][1] == "socketcan":
         pytest.skip("a minute of steps is too slow under emulation; the memory does not depend on the bus")
     rig = start_rig(start_process, bus_args, "--lockstep", "--scenario", "nominal", "--no-telemetry")
-    link = RigLink(test_bus)
+    link = RawLink(test_bus)
     first_contact(link)
     marks = {}
     for k in range(60_001):

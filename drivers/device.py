@@ -1,0 +1,277 @@
+"""The device interface: what the control loop and the safety supervisor see instead of CAN frames.
+
+Like ros2_control's hardware interface: backends turn frames into a typed `Reading` (SI units,
+each sample with its validity and arrival time) and a typed `DriveCommand` into frames. The loop
+never sees an identifier, a counter or a status bit. A `DeviceSet` joins the backends that serve
+one rig on one bus (e.g. a CiA 402 drive + a DBC-described PSD node) and routes each received
+frame to the backend that owns its identifier.
+
+Backends are chosen by name in the TOML (`[device] drive = "...", sway_sensor = "..."`) through
+`BACKENDS`, the way python-can chooses interfaces; adding one is its module plus a line there.
+Nothing here raises on a bad frame: backends reject and count, the supervisor decides.
+"""
+from __future__ import annotations
+
+import enum
+import importlib
+import math
+from dataclasses import dataclass, field
+
+import can
+
+from drivers.bus import ReceiveErrors
+
+# name -> (module, class); each class declares the roles it can serve ("drive", "sway_sensor")
+BACKENDS: dict[str, tuple[str, str]] = {
+    "protocol_v1": ("drivers.protocol_v1.device", "ProtocolV1Device"),
+    "cia402": ("drivers.cia402.device", "Cia402Drive"),
+    "dbc": ("drivers.dbc_sensor", "DbcSensor"),
+}
+
+
+class DriveState(enum.Enum):
+    UNKNOWN = "unknown"        # nothing heard from the drive yet
+    DISABLED = "disabled"      # no torque (CiA 402: switch on disabled / ready / switched on)
+    ENABLED = "enabled"        # following the current command (CiA 402: operation enabled)
+    STOPPING = "stopping"      # quick stop active
+    FAULT = "fault"
+
+
+@dataclass(slots=True)
+class Sample:
+    """The latest valid value of one measured quantity."""
+    value: float = math.nan    # SI [rad]
+    valid: bool = False        # the sensor says the value is good (PSD: light spot seen)
+    t: float = -math.inf       # monotonic arrival time of the latest frame carrying it [s]
+    seq: int = -1              # sample number: advances by the sample periods between two samples
+    period: float = 0.001      # the sensor's nominal sample period [s] (plausibility, silence)
+    count: int = 0             # frames that carried it
+
+    def age(self, now: float) -> float:
+        return now - self.t
+
+    def put(self, value: float, valid: bool, now: float, seq: int) -> None:
+        self.value, self.valid, self.t, self.seq = value, valid, now, seq
+        self.count += 1
+
+
+@dataclass(slots=True)
+class Reading:
+    """Everything the loop and the supervisor need about the rig, in SI units."""
+    crank_angle: Sample = field(default_factory=Sample)      # crank (drive output) angle q [rad]
+    sway_angle: Sample = field(default_factory=Sample)       # theta [rad]
+    drive_state: DriveState = DriveState.UNKNOWN
+    fault: str | None = None          # the drive's fault code/text while drive_state is FAULT
+    measured_current: float = math.nan  # [A], where the hardware reports one
+    answered: int | None = None       # token of the latest command the drive reports applied (lockstep, latency)
+    answered_t: float = math.nan      # bus timestamp of the frame that reported it [s]
+    alarm: str | None = None          # a device-level reason to stop (replay, second sender, sensor range...)
+
+
+@dataclass(frozen=True, slots=True)
+class DriveCommand:
+    current: float = 0.0       # motor current command [A]
+    enable: bool = False
+    quick_stop: bool = False
+    fault_reset: bool = False
+
+    @property
+    def is_stop(self) -> bool:
+        return self.quick_stop or not self.enable
+
+
+DISABLE = DriveCommand()
+QUICK_STOP = DriveCommand(quick_stop=True)
+
+
+class Port:
+    """The bus as a backend sends on it: never raises, counts failures (a real-time sender never waits)."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.send_errors = 0
+        self.last_send_error: str | None = None
+
+    def send(self, can_id: int, data: bytes, extended: bool = False) -> bool:
+        try:
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended), timeout=0.0)
+            return True
+        except (can.CanError, OSError, ValueError) as exc:
+            self.send_errors += 1
+            self.last_send_error = f"{type(exc).__name__}: {exc}"
+            return False
+
+
+class Device:
+    """A backend. `roles` it can serve; `rx_ids` the identifiers it owns (11-bit; extended ids as
+    id | EXTENDED). Lifecycle: start() once before the loop (may block: NMT, SDO), then handle()
+    per frame and update() per cycle, command() for drives, stop() on every exit path."""
+
+    name = "device"                      # its key in BACKENDS
+    roles: frozenset[str] = frozenset()
+    rx_ids: frozenset[int] = frozenset()
+
+    def start(self, deadline: float) -> None:
+        """Bring-up before the loop (configure the node); raise DeviceError naming what failed."""
+
+    def handle(self, msg: can.Message, now: float) -> None:
+        raise NotImplementedError
+
+    def update(self, r: Reading, roles: frozenset[str]) -> None:
+        """Write the quantities of `roles` this backend serves into `r`."""
+        raise NotImplementedError
+
+    def command(self, cmd: DriveCommand, cycle: int) -> int | None:
+        """Send one drive command; returns the token `Reading.answered` shows once applied."""
+        raise NotImplementedError(f"{type(self).__name__} is not a drive")
+
+    def on_sync(self, now: float) -> None:
+        """A SYNC was sent: backends that sample on SYNC note it."""
+
+    def forget_sequences(self) -> None:
+        """Frames were knowingly skipped: follow counters afresh."""
+
+    def stop(self) -> None:
+        """Leave the node safe (drives: disabled). Must not raise."""
+
+    def stats(self) -> dict:
+        return {}
+
+
+class DeviceError(Exception):
+    """A backend could not be configured or brought up; the message names the setting or the node."""
+
+
+EXTENDED = 1 << 31
+
+
+def rad_per_count(counts_per_rev: int, gear_ratio: float) -> float:
+    """Crank angle per encoder count [rad]: the one counts->rad conversion (encoder on the motor shaft,
+    `gear_ratio` motor turns per crank turn)."""
+    return 2.0 * math.pi / (counts_per_rev * gear_ratio)
+
+
+def backend_class(name: str, role: str, field_name: str) -> type[Device]:
+    from controller.errors import ConfigError
+    if name not in BACKENDS:
+        raise ConfigError(f"{field_name} = {name!r}: unknown device backend (known: {', '.join(sorted(BACKENDS))})")
+    module, cls_name = BACKENDS[name]
+    cls = getattr(importlib.import_module(module), cls_name)
+    if role not in cls.roles:
+        raise ConfigError(f"{field_name} = {name!r}: this backend cannot serve as {role} "
+                          f"(it serves: {', '.join(sorted(cls.roles))})")
+    return cls
+
+
+def open_devices(bus: can.BusABC, exp, lockstep: bool = False) -> "DeviceSet":
+    """The backends `exp.device` names, on `bus` (one object when one backend serves both roles)."""
+    cfg = exp.device
+    port = Port(bus)
+    drive_cls = backend_class(cfg.drive, "drive", "device.drive")
+    sensor_cls = backend_class(cfg.sway_sensor, "sway_sensor", "device.sway_sensor")
+    drive = drive_cls(exp, port, lockstep)
+    sensor = drive if sensor_cls is drive_cls else sensor_cls(exp, port, lockstep)
+    return DeviceSet(bus, drive, sensor, port)
+
+
+class DeviceSet:
+    """The rig as the loop sees it: backends on one bus, one Reading, one command path."""
+
+    def __init__(self, bus: can.BusABC, drive: Device, sway_sensor: Device, port: Port | None = None,
+                 max_frames: int = 200):
+        self.bus = bus
+        self.port = port or Port(bus)
+        self.drive, self.sway_sensor = drive, sway_sensor
+        self.devices = [drive] if sway_sensor is drive else [drive, sway_sensor]
+        self._roles = {id(drive): frozenset({"drive"} | ({"sway_sensor"} if sway_sensor is drive else set())),
+                       id(sway_sensor): frozenset({"sway_sensor"} | ({"drive"} if sway_sensor is drive else set()))}
+        self._route: dict[int, Device] = {}
+        for d in self.devices:
+            for i in d.rx_ids:
+                other = self._route.get(i)
+                if other is not None and other is not d:
+                    raise DeviceError(f"CAN id 0x{i & 0x1FFFFFFF:x} is claimed by both {type(other).__name__} "
+                                      f"and {type(d).__name__}: give them different identifiers")
+                self._route[i] = d
+        self._rx = ReceiveErrors(bus)
+        self.max_frames = max_frames
+        self.frames_ignored = 0            # frames with identifiers no backend owns
+        self.reading = Reading()
+
+    # -- receive ------------------------------------------------------------------
+    def recv(self, timeout: float) -> can.Message | None:
+        return self._rx.recv(timeout)
+
+    def handle(self, msg: can.Message, now: float) -> None:
+        if msg.is_error_frame:
+            self.reading.alarm = self.reading.alarm or "CAN error frame received"
+            return
+        key = msg.arbitration_id | (EXTENDED if msg.is_extended_id else 0)
+        dev = self._route.get(key)
+        if dev is None and msg.is_extended_id:
+            dev = self._route.get(msg.arbitration_id)    # an 11-bit id sent as extended: the backend rejects it
+        if dev is None:
+            self.frames_ignored += 1
+            return
+        dev.handle(msg, now)
+
+    def poll(self, now: float, timeout: float = 0.0) -> int:
+        """Handle what has arrived (waiting up to `timeout` for the first frame), at most max_frames."""
+        n = 0
+        while n < self.max_frames:
+            msg = self._rx.recv(timeout if n == 0 else 0.0)
+            if msg is None:
+                break
+            self.handle(msg, now)
+            n += 1
+        return n
+
+    def read(self) -> Reading:
+        r = self.reading
+        for d in self.devices:
+            d.update(r, self._roles[id(d)])
+        return r
+
+    # -- command ------------------------------------------------------------------
+    def command(self, cmd: DriveCommand, cycle: int = -1) -> int | None:
+        return self.drive.command(cmd, cycle)
+
+    def frame_counts(self) -> tuple[int, int]:
+        """(frames rejected, frames lost) over all backends."""
+        rej = lost = 0
+        for d in self.devices:
+            st = d.stats()
+            rej += sum(st.get("frames_rejected", {}).values())
+            lost += st.get("frames_lost", 0)
+        return rej, lost
+
+    def start(self, deadline: float) -> None:
+        for d in self.devices:
+            d.start(deadline)
+
+    def forget_sequences(self) -> None:
+        for d in self.devices:
+            d.forget_sequences()
+
+    def stop(self) -> None:
+        for d in self.devices:
+            try:
+                d.stop()
+            except Exception:          # the bus may be gone; the other backends still get their stop
+                pass
+
+    @property
+    def recv_errors(self) -> int:
+        return self._rx.count
+
+    @property
+    def last_recv_error(self) -> str | None:
+        return self._rx.last
+
+    def stats(self) -> dict:
+        out = {"frames_ignored": self.frames_ignored, "recv_errors": self.recv_errors,
+               "last_recv_error": self.last_recv_error, "send_errors": self.port.send_errors,
+               "last_send_error": self.port.last_send_error}
+        for d in self.devices:
+            out[d.name] = d.stats()
+        return out

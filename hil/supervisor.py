@@ -1,0 +1,87 @@
+"""The safety supervisor: pure checks of a `Reading` (drivers/device.py), no I/O and no clocks.
+
+`check()` returns the reason to stop, or None. It sees SI values and sample numbers only, so the
+same rules hold for every device backend: a silent sensor, a drive fault or dropping out of
+ENABLED mid-run, a device alarm (replay, second sender, sensor range), a sample the plant cannot
+produce (plausibility), an invalid sway angle, the soft limits and the sway limit.
+"""
+from __future__ import annotations
+
+import math
+
+from controller.linkage import Linkage
+from drivers.device import DriveState, Reading
+
+
+class Supervisor:
+    def __init__(self, safety, linkage: Linkage, period: float, lockstep: bool = False):
+        """`safety`: hil.config.SafetyConfig; `period`: the control period [s]."""
+        self.s, self.linkage, self.lockstep = safety, linkage, lockstep
+        self.sensor_timeout = safety.sensor_timeout_periods * period   # [s]
+        self.sway_limit = math.radians(safety.sway_limit_deg)           # [rad]
+        self.max_sway_rate = math.radians(safety.max_sway_rate_deg_s)   # [rad/s]
+        # quantisation slack of the plausibility check: two counts of any encoder finer than 5e-5 rad
+        # per count, at the largest J of the linkage (J <= 2 l1): 0.15 mm
+        self._slack = 2 * 5e-5 * 2 * linkage.l1
+        self.reset()
+
+    def reset(self) -> None:
+        self._x_prev: tuple[int, float] | None = None     # (seq, trolley_position [m]) last checked
+        self._th_prev: tuple[int, float] | None = None    # (seq, sway_angle [rad])
+        self._implausible: str | None = None              # latched: one bad sample stops the run
+
+    def check(self, r: Reading, now: float, running: bool) -> str | None:
+        """`running`: the drive must be ENABLED (a RUNNING cycle after the first)."""
+        s = self.s
+        q, th = r.crank_angle, r.sway_angle
+        if not self.lockstep:
+            for name, smp in (("encoder", q), ("PSD camera", th)):
+                age = smp.age(now)
+                if age > self.sensor_timeout:
+                    return (f"{name} silent: no valid frame for {age * 1e3:.1f} ms "
+                            f"(limit {s.sensor_timeout_periods:g} control periods = {self.sensor_timeout * 1e3:.1f} ms)")
+        if r.drive_state is DriveState.FAULT:
+            return f"rig reports FAULT ({r.fault or 'fault code not reported yet'})"
+        if running and r.drive_state is not DriveState.ENABLED:
+            return f"rig reports the drive {r.drive_state.value} during the run"
+        if r.alarm:
+            return r.alarm
+        x = self.linkage.position(q.value)                  # eq. (12)
+        reason = self._plausible(q.seq, x, q.period, th.seq, th.value, th.period)
+        if reason:
+            return reason
+        if not th.valid:
+            return "PSD camera reports its sway_angle not VALID"
+        if not s.position_min <= x <= s.position_max:
+            return f"trolley_position {x:.4f} m outside the soft limits [{s.position_min}, {s.position_max}] m"
+        if abs(th.value) > self.sway_limit:
+            return f"sway_angle {math.degrees(th.value):.2f} deg beyond the limit +-{s.sway_limit_deg} deg"
+        return None
+
+    def _plausible(self, q_seq: int, x: float, q_period: float, th_seq: int, th: float, th_period: float) -> str | None:
+        """A sample the plant cannot produce since the previous one is spoofed or corrupt (latched)."""
+        if self._implausible:
+            return self._implausible
+        s, prev = self.s, self._x_prev
+        if prev is None or q_seq != prev[0]:
+            if prev is not None:
+                frames = max(q_seq - prev[0], 1)
+                dx = abs(x - prev[1])
+                if dx > s.max_trolley_speed * frames * q_period + self._slack:
+                    self._implausible = (
+                        f"ENCODER jump of {dx * 1e3:.1f} mm in {frames} frame(s) ({dx / (frames * q_period):.2f} m/s, "
+                        f"beyond safety.max_trolley_speed = {s.max_trolley_speed:g} m/s): a spoofed or corrupted "
+                        "sample, or a trolley out of control")
+            self._x_prev = (q_seq, x)
+        prev = self._th_prev
+        if prev is None or th_seq != prev[0]:
+            if prev is not None and math.isfinite(th) and math.isfinite(prev[1]):
+                frames = max(th_seq - prev[0], 1)
+                step = abs(th - prev[1])
+                if step > self.max_sway_rate * frames * th_period + 1e-5:
+                    self._implausible = self._implausible or (
+                        f"PSD_ANGLE jump of {math.degrees(step):.3f} deg in {frames} frame(s) (beyond "
+                        f"safety.max_sway_rate_deg_s = {s.max_sway_rate_deg_s:g}): a spoofed or corrupted sample, "
+                        "or a load out of control")
+            self._th_prev = (th_seq, th)
+        return self._implausible

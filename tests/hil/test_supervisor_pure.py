@@ -1,0 +1,95 @@
+"""The safety supervisor on hand-made Readings: no bus, no backend. Each rule must stop with a
+reason that names it, and a healthy reading must pass."""
+import math
+
+import pytest
+
+from controller.linkage import Linkage
+from drivers.device import DriveState, Reading, Sample
+from hil.config import SafetyConfig
+from hil.supervisor import Supervisor
+
+LK = Linkage(0.77, 0.8)
+
+
+def q_at(x: float) -> float:
+    lo, hi = -1.5, 1.5                  # eq. (12) is monotonic in q: bisection
+    for _ in range(80):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if LK.position(mid) < x else (lo, mid)
+    return lo
+
+
+def reading(x=0.5, deg=0.0, t=0.0, seq=0, valid=True, state=DriveState.ENABLED, **kw) -> Reading:
+    r = Reading(crank_angle=Sample(q_at(x), True, t, seq, 0.001, 1),
+                sway_angle=Sample(math.radians(deg), valid, t, seq, 0.001, 1), drive_state=state)
+    for k, v in kw.items():
+        setattr(r, k, v)
+    return r
+
+
+def sup(lockstep=False, **safety) -> Supervisor:
+    return Supervisor(SafetyConfig(**safety), LK, 0.001, lockstep)
+
+
+def test_healthy_readings_pass_as_the_trolley_moves():
+    s = sup()
+    for k in range(100):
+        assert s.check(reading(x=0.5 + 0.001 * k, deg=0.01 * k, t=k * 1e-3, seq=k), k * 1e-3, True) is None
+
+
+def test_silence_counts_in_control_periods_and_not_in_lockstep():
+    r = reading(t=0.0)
+    assert sup().check(r, 0.0049, True) is None
+    assert sup().check(r, 0.0051, True).startswith("encoder silent: no valid frame for 5.1 ms")
+    r.crank_angle.t = 0.005
+    assert sup().check(r, 0.0051, True).startswith("PSD camera silent")
+    assert sup(lockstep=True).check(r, 100.0, True) is None     # a slow rig in lockstep is not a fault
+
+
+@pytest.mark.parametrize("state, running, expect", [
+    (DriveState.FAULT, False, "rig reports FAULT (EMCY 0x2310 overcurrent)"),
+    (DriveState.DISABLED, True, "rig reports the drive disabled during the run"),
+    (DriveState.STOPPING, True, "rig reports the drive stopping during the run"),
+    (DriveState.DISABLED, False, None),                          # before the run: expected
+])
+def test_drive_state(state, running, expect):
+    r = reading(state=state, fault="EMCY 0x2310 overcurrent" if state is DriveState.FAULT else None)
+    assert sup().check(r, 0.0, running) == expect
+
+
+def test_a_fault_without_its_code_says_so():
+    assert "fault code not reported yet" in sup().check(reading(state=DriveState.FAULT), 0.0, False)
+
+
+def test_device_alarm_is_the_reason():
+    assert sup().check(reading(alarm="a second sender on DRIVE_CMD"), 0.0, True) == "a second sender on DRIVE_CMD"
+
+
+def test_plausibility_uses_the_sample_numbers():
+    s = sup()
+    assert s.check(reading(x=0.5, seq=0), 0.0, True) is None
+    # 15 mm after 10 sample periods is 1.5 m/s: plausible; the same 15 mm in one period is not
+    assert s.check(reading(x=0.515, seq=10, t=0.01), 0.01, True) is None
+    why = s.check(reading(x=0.530, seq=11, t=0.011), 0.011, True)
+    assert why.startswith("ENCODER jump of 15.0 mm in 1 frame(s)")
+    assert s.check(reading(x=0.530, seq=12, t=0.012), 0.012, True) == why      # latched
+
+
+def test_sway_jump():
+    s = sup()
+    assert s.check(reading(deg=1.0, seq=0), 0.0, True) is None
+    assert s.check(reading(deg=1.2, seq=1, t=0.001), 0.001, True) is None          # 200 deg/s < 300
+    assert s.check(reading(deg=1.6, seq=2, t=0.002), 0.002, True).startswith("PSD_ANGLE jump of 0.400 deg")
+
+
+@pytest.mark.parametrize("x, ok", [(0.1499, False), (0.1501, True), (1.4499, True), (1.4501, False)])
+def test_soft_limits(x, ok):
+    why = sup().check(reading(x=x), 0.0, True)
+    assert (why is None) == ok and (ok or "outside the soft limits" in why)
+
+
+def test_sway_valid_and_limit():
+    assert sup().check(reading(valid=False), 0.0, True) == "PSD camera reports its sway_angle not VALID"
+    assert sup().check(reading(deg=19.9), 0.0, True) is None
+    assert sup().check(reading(deg=-20.1), 0.0, True).startswith("sway_angle -20.10 deg beyond the limit")
