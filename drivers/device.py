@@ -15,17 +15,18 @@ from __future__ import annotations
 import enum
 import importlib
 import math
+import time
 from dataclasses import dataclass, field
 
 import can
 
 from drivers.bus import ReceiveErrors
 
-# name -> (module, class); each class declares the roles it can serve ("drive", "sway_sensor")
-BACKENDS: dict[str, tuple[str, str]] = {
-    "protocol_v1": ("drivers.protocol_v1.device", "ProtocolV1Device"),
-    "cia402": ("drivers.cia402.device", "Cia402Drive"),
-    "dbc": ("drivers.dbc_sensor", "DbcSensor"),
+# name -> (module, class, the roles it can serve); imported only when chosen
+BACKENDS: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    "protocol_v1": ("drivers.protocol_v1.device", "ProtocolV1Device", ("drive", "sway_sensor")),
+    "cia402": ("drivers.cia402.device", "Cia402Drive", ("drive",)),
+    "dbc": ("drivers.dbc_sensor", "DbcSensor", ("sway_sensor",)),
 }
 
 
@@ -103,12 +104,11 @@ class Port:
 
 
 class Device:
-    """A backend. `roles` it can serve; `rx_ids` the identifiers it owns (11-bit; extended ids as
-    id | EXTENDED). Lifecycle: start() once before the loop (may block: NMT, SDO), then handle()
+    """A backend (its roles are in BACKENDS). `rx_ids`: the identifiers it owns (11-bit; extended ids
+    as id | EXTENDED). Lifecycle: start() once before the loop (may block: NMT, SDO), then handle()
     per frame and update() per cycle, command() for drives, stop() on every exit path."""
 
     name = "device"                      # its key in BACKENDS
-    roles: frozenset[str] = frozenset()
     rx_ids: frozenset[int] = frozenset()
 
     def start(self, deadline: float) -> None:
@@ -117,16 +117,23 @@ class Device:
     def handle(self, msg: can.Message, now: float) -> None:
         raise NotImplementedError
 
-    def update(self, r: Reading, roles: frozenset[str]) -> None:
-        """Write the quantities of `roles` this backend serves into `r`."""
+    def update(self, r: Reading, roles: frozenset[str], now: float) -> None:
+        """Write the quantities of `roles` this backend serves into `r` (`now`: monotonic [s])."""
         raise NotImplementedError
 
     def command(self, cmd: DriveCommand, cycle: int) -> int | None:
         """Send one drive command; returns the token `Reading.answered` shows once applied."""
         raise NotImplementedError(f"{type(self).__name__} is not a drive")
 
-    def on_sync(self, now: float) -> None:
+    def on_sync(self) -> None:
         """A SYNC was sent: backends that sample on SYNC note it."""
+
+    @classmethod
+    def measurement_model(cls, exp) -> dict:
+        """How this backend quantises what it carries, for the offline simulator to see the same values:
+        {"crank_angle": f(q [rad]) -> rad, "current": f(A) -> A applied, "sway_angle": f(rad) -> rad}
+        for the roles it serves."""
+        return {}
 
     def forget_sequences(self) -> None:
         """Frames were knowingly skipped: follow counters afresh."""
@@ -155,12 +162,11 @@ def backend_class(name: str, role: str, field_name: str) -> type[Device]:
     from controller.errors import ConfigError
     if name not in BACKENDS:
         raise ConfigError(f"{field_name} = {name!r}: unknown device backend (known: {', '.join(sorted(BACKENDS))})")
-    module, cls_name = BACKENDS[name]
-    cls = getattr(importlib.import_module(module), cls_name)
-    if role not in cls.roles:
+    module, cls_name, roles = BACKENDS[name]
+    if role not in roles:
         raise ConfigError(f"{field_name} = {name!r}: this backend cannot serve as {role} "
-                          f"(it serves: {', '.join(sorted(cls.roles))})")
-    return cls
+                          f"(it serves: {', '.join(roles)})")
+    return getattr(importlib.import_module(module), cls_name)
 
 
 def open_devices(bus: can.BusABC, exp, lockstep: bool = False) -> "DeviceSet":
@@ -171,7 +177,18 @@ def open_devices(bus: can.BusABC, exp, lockstep: bool = False) -> "DeviceSet":
     sensor_cls = backend_class(cfg.sway_sensor, "sway_sensor", "device.sway_sensor")
     drive = drive_cls(exp, port, lockstep)
     sensor = drive if sensor_cls is drive_cls else sensor_cls(exp, port, lockstep)
-    return DeviceSet(bus, drive, sensor, port)
+    ds = DeviceSet(bus, drive, sensor, port)
+    if cfg.sync.enabled:
+        ds.sync_cob_id = cfg.sync.cob_id
+    return ds
+
+
+def measurement_model(exp) -> dict:
+    """The quantisation the configured backends apply (Device.measurement_model), joined."""
+    cfg = exp.device
+    drive = backend_class(cfg.drive, "drive", "device.drive").measurement_model(exp)
+    sensor = backend_class(cfg.sway_sensor, "sway_sensor", "device.sway_sensor").measurement_model(exp)
+    return {"crank_angle": drive["crank_angle"], "current": drive["current"], "sway_angle": sensor["sway_angle"]}
 
 
 class DeviceSet:
@@ -197,6 +214,8 @@ class DeviceSet:
         self.max_frames = max_frames
         self.frames_ignored = 0            # frames with identifiers no backend owns
         self.reading = Reading()
+        self.sync_cob_id: int | None = None   # set by open_devices from [device.sync]
+        self._last_keepalive = -math.inf
 
     # -- receive ------------------------------------------------------------------
     def recv(self, timeout: float) -> can.Message | None:
@@ -226,15 +245,28 @@ class DeviceSet:
             n += 1
         return n
 
-    def read(self) -> Reading:
+    def read(self, now: float) -> Reading:
         r = self.reading
         for d in self.devices:
-            d.update(r, self._roles[id(d)])
+            d.update(r, self._roles[id(d)], now)
         return r
 
     # -- command ------------------------------------------------------------------
     def command(self, cmd: DriveCommand, cycle: int = -1) -> int | None:
-        return self.drive.command(cmd, cycle)
+        """The drive command, then SYNC where configured (it applies the command and starts sampling)."""
+        token = self.drive.command(cmd, cycle)
+        if self.sync_cob_id is not None:
+            self.port.send(self.sync_cob_id, b"")
+            for d in self.devices:
+                d.on_sync()
+        return token
+
+    def keepalive(self, now: float) -> None:
+        """Outside the cycle (waiting for first samples): with SYNC, a disabled command and SYNC every
+        10 ms, so nodes that sample only on SYNC can be heard."""
+        if self.sync_cob_id is not None and now - self._last_keepalive >= 0.01:
+            self._last_keepalive = now
+            self.command(DISABLE)
 
     def frame_counts(self) -> tuple[int, int]:
         """(frames rejected, frames lost) over all backends."""
@@ -254,10 +286,18 @@ class DeviceSet:
             d.forget_sequences()
 
     def stop(self) -> None:
+        """Quick stop, then disable (2 ms later, so the drive sees the quick stop on its own tick), then
+        each backend's own shutdown. Never raises: the bus may be gone."""
+        for cmd in (QUICK_STOP, DISABLE):
+            try:
+                self.command(cmd)
+            except Exception:
+                pass
+            time.sleep(0.002)
         for d in self.devices:
             try:
                 d.stop()
-            except Exception:          # the bus may be gone; the other backends still get their stop
+            except Exception:          # the other backends still get their stop
                 pass
 
     @property

@@ -23,9 +23,10 @@ import numpy as np
 from controller.base import Measurement
 from controller.cases import CASES, make_controller
 from controller.trajectory import Trajectory
+from drivers.device import measurement_model
 from hil.config import ExperimentConfig, RealtimeConfig
 from virtual_rig.plant import CranePlant
-from virtual_rig.sensors import PsdCamera, measured_crank_angle
+from virtual_rig.sensors import PsdCamera
 
 
 def _q(a, qs=(50, 99, 99.9, 100)) -> dict:
@@ -43,9 +44,10 @@ def step_cost(exp: ExperimentConfig) -> dict:
         plant, camera = CranePlant(exp.rig, exp.disturbances), PsdCamera(exp.psd)
         traj, ctrl = Trajectory(exp.trajectory, exp.controller.nominal), make_controller(case, exp.controller)
         dt, st, cost = exp.dt, plant.state, []
+        crank = measurement_model(exp)["crank_angle"]
         for k in range(exp.n_steps + 1):
             camera.update(k * dt, st.theta)
-            m = Measurement(measured_crank_angle(exp.encoder, st.q), camera.latest.angle_urad * 1e-6)
+            m = Measurement(crank(st.q), camera.latest.angle_urad * 1e-6)
             ref = traj.sample(k * dt)
             t0 = time.perf_counter_ns()
             o = ctrl.step(m, ref, dt)

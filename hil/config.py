@@ -226,6 +226,12 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
         data = _merge(data, {"trajectory": {"start_position": rig_x0}})
     elif tr_x0 is not None and rig_x0 is None:
         data = _merge(data, {"rig": {"initial_position": tr_x0}})
+    base = Path(path).resolve().parent if path is not None else None
+    dev = data.get("device", {})
+    for table, key in (("dbc", "file"), ("cia402", "eds")):     # file names relative to the TOML's folder
+        v = dev.get(table, {}).get(key) if isinstance(dev.get(table), dict) else None
+        if isinstance(v, str) and v and base is not None and not Path(v).expanduser().is_absolute():
+            data = _merge(data, {"device": {table: {key: str(base / Path(v).expanduser())}}})
     return _build(ExperimentConfig, data, "")
 
 

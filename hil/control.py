@@ -26,7 +26,7 @@ from controller.base import Measurement
 from controller.cases import make_controller
 from controller.linkage import Linkage
 from controller.trajectory import Trajectory
-from drivers.device import DISABLE, DeviceSet, DriveCommand, DriveState
+from drivers.device import DISABLE, DeviceError, DeviceSet, DriveCommand, DriveState
 from hil.config import ExperimentConfig
 from hil.realtime import wait_until
 from hil.simulate import COLUMNS
@@ -99,9 +99,9 @@ class ControlProcess:
             self._event("state", state)
 
     # -- devices ---------------------------------------------------------------
-    def _read(self):
+    def _read(self, now: float | None = None):
         """The current Reading; notes the command->answer latency when a new command shows applied."""
-        r = self.devices.read()
+        r = self.devices.read(time.monotonic() if now is None else now)
         tok = r.answered
         if tok is not None and tok != self._last_answered:
             self._last_answered = tok
@@ -126,7 +126,7 @@ class ControlProcess:
             raise StopRun(f"stopped by {self.stop_signal}")
         if self.recording_error:
             raise StopRun(f"recording failed: {self.recording_error}")
-        r = self._read()
+        r = self._read(now)
         reason = self.supervisor.check(r, now, running and self.k >= 0)
         if reason:
             raise StopRun(reason)
@@ -160,8 +160,9 @@ class ControlProcess:
             self._event("backlog", f"{n} frame(s) queued before the start discarded")
         return n
 
-    def _poll_until(self, done, timeout: float, what: str) -> None:
-        """Handle frames until done(reading) or a stop; StopRun(what) after `timeout` s."""
+    def _poll_until(self, done, timeout: float, what: str, keepalive: bool = False) -> None:
+        """Handle frames until done(reading) or a stop; StopRun(what) after `timeout` s. `keepalive`:
+        before the run, let SYNC-sampled nodes be heard (DeviceSet.keepalive)."""
         end = time.monotonic() + timeout
         while not done(self._read()):
             if self.stop_signal:
@@ -169,7 +170,9 @@ class ControlProcess:
             now = time.monotonic()
             if now > end:
                 raise StopRun(what)
-            self.devices.poll(time.monotonic(), min(0.05, end - now))
+            if keepalive:
+                self.devices.keepalive(now)
+            self.devices.poll(time.monotonic(), min(0.01, end - now))
 
     def _wait_sensors(self) -> None:
         self._set_state("WAIT_SENSORS")
@@ -180,11 +183,11 @@ class ControlProcess:
             return [n for n, s in (("crank_angle (encoder)", r.crank_angle), ("sway_angle (PSD camera)", r.sway_angle))
                     if s.count == 0]
         try:
-            self._poll_until(lambda r: not missing(r), t, "")
+            self._poll_until(lambda r: not missing(r), t, "", keepalive=True)
         except StopRun as stop:
             if stop.reason:
                 raise
-            raise StopRun(f"no {' and '.join(missing(self.devices.read()))} samples from the rig within {t} s "
+            raise StopRun(f"no {' and '.join(missing(self.devices.read(time.monotonic())))} samples from the rig within {t} s "
                           "(is `hil rig` running on this bus, and does [device] describe it?)") from None
         if self._read().drive_state is DriveState.FAULT:
             if not self.run_cfg.fault_reset:
@@ -219,9 +222,19 @@ class ControlProcess:
 
     def _run_lockstep(self) -> None:
         # A disabled command first: its answer proves the link and ends the rig's handshake, so no
-        # handshake sample can be mistaken for the answer to the first ENABLE.
+        # handshake sample can be mistaken for the answer to the first ENABLE. Then enable with zero
+        # current, one answered command at a time, until the drive reports ENABLED (one command for
+        # protocol v1, three CiA 402 transitions): the rig steps the plant only while the drive stays
+        # enabled, so cycle 0 starts from the state the offline simulator starts from.
         self._set_state("ENABLING")
         self._wait_answer(self._command(DISABLE, -1))
+        for _ in range(10):
+            r = self._check(time.monotonic(), running=False)
+            if r.drive_state is DriveState.ENABLED:
+                break
+            self._wait_answer(self._command(DriveCommand(enable=True), -1))
+        else:
+            raise StopRun(f"drive not ENABLED after 10 enable commands (it reports {r.drive_state.value})")
         self._set_state("RUNNING")
         n = self.exp.n_steps
         clock = time.perf_counter
@@ -274,6 +287,11 @@ class ControlProcess:
         """Run to completion or to a safety stop; returns "completed" or the stop reason."""
         reason = "completed"
         try:
+            self._set_state("STARTING")
+            try:
+                self.devices.start(time.monotonic() + self.exp.safety.first_contact_timeout_s)
+            except DeviceError as exc:
+                raise StopRun(f"device start-up failed: {exc}") from None
             self._wait_sensors()
             if self.run_cfg.lockstep:
                 self._run_lockstep()

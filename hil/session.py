@@ -32,7 +32,7 @@ from hil.recording import BusLog, CsvStream, TappedBus
 from hil.simulate import COLUMNS, metrics_of
 from hil.telemetry import Telemetry
 
-EXIT_OK, EXIT_INTERNAL, EXIT_STOPPED = 0, 1, 3
+EXIT_OK, EXIT_INTERNAL, EXIT_CONFIG, EXIT_STOPPED = 0, 1, 2, 3
 BYTES_PER_CYCLE = 1200    # timeseries + timing rows and ~4 candump lines, with a margin
 
 
@@ -238,4 +238,6 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         return 128 + int(signal.Signals[proc.stop_signal])   # the shell's convention: 130 SIGINT, 143 SIGTERM
     if reason.startswith("internal error"):
         return EXIT_INTERNAL
+    if reason.startswith("device start-up failed"):
+        return EXIT_CONFIG             # the device map does not fit the hardware: fix the TOML
     return EXIT_OK if complete else EXIT_STOPPED

@@ -2,7 +2,9 @@
 
 The sequence per control period k (t = k dt) is the same one the bus runs in
 lockstep: sensors sample the plant at t -> controller step -> drive applies the
-command (quantised to the protocol's mA) -> plant advances dt.
+command -> plant advances dt. Measurements and the applied current are quantised as the
+configured device backends carry them (Device.measurement_model), so a lockstep run over the
+bus is bit-identical to this one for every backend.
 """
 from __future__ import annotations
 
@@ -13,11 +15,11 @@ import numpy as np
 from controller.base import Measurement
 from controller.cases import make_controller
 from controller.trajectory import Trajectory
-from drivers.protocol_v1.codec import quantise_current
+from drivers.device import measurement_model
 from hil.config import ExperimentConfig
 from hil.metrics import Metrics, compute_metrics
 from virtual_rig.plant import CranePlant
-from virtual_rig.sensors import PsdCamera, measured_crank_angle
+from virtual_rig.sensors import PsdCamera
 
 # Recorded columns: one name per concept, shared with the CSV, the bus recording and telemetry.
 COLUMNS = ("time", "trolley_position", "trolley_position_cmd", "position_error", "trolley_velocity",
@@ -38,18 +40,20 @@ def run_offline(cfg: ExperimentConfig, case: int) -> RunResult:
     ctrl = make_controller(case, cfg.controller)
     dt, n = cfg.dt, cfg.n_steps
     rows = np.empty((n + 1, len(COLUMNS)))
-    enc, st = cfg.encoder, plant.state
+    mm = measurement_model(cfg)     # what the configured device backends' frames can carry
+    crank, sway, applied = mm["crank_angle"], mm["sway_angle"], mm["current"]
+    st = plant.state
     for k in range(n + 1):
         t = k * dt
         camera.update(t, st.theta)
-        m = Measurement(measured_crank_angle(enc, st.q), camera.latest.angle_urad * 1e-6)
+        m = Measurement(crank(st.q), sway(camera.latest.angle_urad * 1e-6))
         ref = traj.sample(t)
         out = ctrl.step(m, ref, dt)
         rows[k] = (t, out.trolley_position, ref.position, out.position_error, out.trolley_velocity,
                    out.sway_angle, ref.sway, out.sliding, out.disturbance_estimate, out.accel_ref,
                    out.current_cmd)
         if k < n:
-            plant.step(quantise_current(out.current_cmd), dt)
+            plant.step(applied(out.current_cmd), dt)
     data = {c: rows[:, j] for j, c in enumerate(COLUMNS)}
     return RunResult(case, data, metrics_of(cfg, data))
 

@@ -1,10 +1,13 @@
 """`hil rig`: the virtual rig as its own process on the bus (docs/protocol.md).
 
-Wires the pure plant, sensors and drive model to the bus; nothing physical is computed here.
-Lockstep mode: the plant advances exactly one control period per valid DRIVE_CMD while the
-drive is ENABLED and answers at once (PSD_ANGLE then ENCODER), so runs are deterministic.
-Real-time mode: the plant follows the wall clock in fixed steps of the encoder period.
-Scenario times (disturbance start) count from the first ENABLE.
+Wires the pure plant, sensors and drive model to the bus through the nodes `[device]` names
+(virtual_rig/nodes.py: protocol v1, or a CiA 402 drive and a DBC-described PSD camera); nothing
+physical is computed here.
+Lockstep mode: the plant advances exactly one control period per drive command (per SYNC where
+[device.sync] is on) while the drive stays ENABLED, and answers at once (the sway sensor's frame,
+then the drive's), so runs are deterministic.
+Real-time mode: the plant follows the wall clock in fixed steps of the encoder period (with SYNC,
+up to each SYNC's arrival too). Scenario times (disturbance start) count from the first ENABLE.
 """
 from __future__ import annotations
 
@@ -20,12 +23,13 @@ import can
 
 from controller.errors import require
 from drivers.bus import ReceiveErrors
-from drivers.protocol_v1.codec import Codec, DriveCmd, FaultCode, PsdStatus, Rejection, RigState
+from drivers.protocol_v1.codec import FaultCode, RigState
 from hil.config import ExperimentConfig
 from hil.realtime import apply_realtime, restore_realtime, wait_until
 from virtual_rig.drive import DriveModel
 from virtual_rig.plant import CranePlant
-from virtual_rig.sensors import PsdCamera, encoder_counts
+from virtual_rig.nodes import make_nodes
+from virtual_rig.sensors import PsdCamera
 
 
 STEP_COST_SAMPLES = 4096
@@ -37,12 +41,15 @@ class RigRunConfig:
     status_period_s: float = 0.1          # RIG_STATUS at 10 Hz
     handshake_period_s: float = 0.05      # lockstep: re-send the first measurement until the first DRIVE_CMD
     inject_fault_at: float | None = None  # [s] after the first ENABLE
+    inject_fault: str = "drive"           # "drive": a latched INJECTED fault; "heartbeat": a CiA 402 node falls silent
     duration: float | None = None         # stop by itself after this many seconds [s]
 
     def __post_init__(self) -> None:
         if self.inject_fault_at is not None:
             require(math.isfinite(self.inject_fault_at) and self.inject_fault_at >= 0, "--inject-fault-at",
                     self.inject_fault_at, "must be a finite time >= 0 s after the first ENABLE")
+        require(self.inject_fault in ("drive", "heartbeat"), "--inject-fault", self.inject_fault,
+                "must be drive or heartbeat")
         if self.duration is not None:
             require(math.isfinite(self.duration) and self.duration > 0, "--duration", self.duration,
                     "must be a finite time > 0 s")
@@ -54,44 +61,48 @@ class RigProcess:
         self.plant = CranePlant(exp.rig, exp.disturbances)
         self.camera = PsdCamera(exp.psd)
         self.drive = DriveModel(exp.drive, exp.rig.travel_min, exp.rig.travel_max)
-        self.codec = Codec(exp.protocol, role="rig")
+        self.sync_on = exp.device.sync.enabled
+        self.sync_id = exp.device.sync.cob_id
         self.stop_requested = False
         self.steps = 0
         self.overruns = 0
+        self.syncs = 0
         # the cost of the last STEP_COST_SAMPLES plant steps only: a long run must not grow (locked) memory
         self.step_cost_ns: deque[int] = deque(maxlen=STEP_COST_SAMPLES)
         self.encoder_frames = 0
         self.send_errors = 0
+        self.frames_ignored = 0
         self._injected = False
+        self.heartbeat_lost = False         # injected: emulated CANopen nodes stop their heartbeat
         self._rx = ReceiveErrors(bus)       # recv never raises: errors counted (drivers/bus.py)
         self.t_enable: float | None = None   # wall time of the first ENABLE (real-time)
-        self.last_flags: int | None = None    # DriveFlags of the last valid DRIVE_CMD
+        self.last_flags: int | None = None    # DriveFlags of the last command applied
         self.state_at_exit: str | None = None
         self.realtime_report: list[str] = []
-        self._status_sent: tuple | None = None
         self.telemetry = None               # hil.telemetry.Telemetry, set by serve()
+        self.nodes = make_nodes(self)       # what [device] names: the rig emulates it
+        self._route = {i: n for n in self.nodes for i in n.rx_ids}
+        self._drive_state_seen = (self.drive.state, self.drive.fault_code)   # events on changes only
+        self._t_plant: float | None = None  # sync mode, real time: wall time the plant has been advanced to
 
     # -- frames out ----------------------------------------------------------
-    def _send(self, enc) -> None:
-        can_id, data = enc
+    def send(self, can_id: int, data: bytes, extended: bool = False) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), timeout=0.0)
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended), timeout=0.0)
         except (can.CanError, OSError, ValueError):
             self.send_errors += 1
 
-    def _send_psd(self, sample) -> None:
-        status = (PsdStatus.VALID if sample.valid else 0) | (PsdStatus.OUT_OF_RANGE if sample.out_of_range else 0)
-        self._send(self.codec.encode_psd(sample.angle_urad, int(status)))
-
-    def _send_encoder(self) -> None:
-        self._send(self.codec.encode_encoder(encoder_counts(self.exp.encoder, self.plant.state.q),
-                                             self.drive.encoder_status, self.drive.echo))
-        self.encoder_frames += 1
+    def _publish(self, sample, on_sync: bool) -> None:
+        for n in self.nodes:
+            n.publish(sample, on_sync)
 
     def _status_if_changed(self) -> None:
-        """RIG_STATUS at once on a state change (the periodic one may be up to 100 ms away)."""
-        if (self.drive.state, self.drive.fault_code) != self._status_sent:
-            self._send_status()
+        """Status at once on a drive state change (the periodic one may be up to 100 ms away)."""
+        for n in self.nodes:
+            n.status_if_changed()
+        seen = (self.drive.state, self.drive.fault_code)
+        if seen != self._drive_state_seen:
+            self._drive_state_seen = seen
             if self.telemetry is not None:
                 self.telemetry.event("drive_state", RigState(self.drive.state).name,
                                      fault_code=FaultCode(self.drive.fault_code).name, t=self.plant.state.t)
@@ -107,27 +118,27 @@ class RigProcess:
                                       "fault_code": FaultCode(self.drive.fault_code).name,
                                       "overruns": self.overruns, "plant_steps": self.steps})
 
-    def _send_status(self) -> None:
-        self._status_sent = (self.drive.state, self.drive.fault_code)
-        self._send(self.codec.encode_rig_status(int(self.drive.state), int(self.drive.fault_code),
-                                                self.drive.current, self.codec.stats.rejected_total))
-
     # -- frames in -----------------------------------------------------------
-    def _on_frame(self, msg: can.Message, now: float):
-        breaks = self.codec.stats.sequence_breaks      # the rig's codec decodes DRIVE_CMD only
-        f = self.codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame)
+    def apply(self, command) -> None:
+        """Run `command` (a call on the drive model); scenario times count from the first ENABLE."""
         enabled = self.drive.state == RigState.ENABLED
-        if isinstance(f, DriveCmd):
-            self.last_flags = f.flags
-            self.drive.on_command(f.current_cmd, f.flags, f.counter, now)   # a stop in it applies first
-            if self.drive.state == RigState.ENABLED and not enabled and self.t_enable is None:
-                self.t_enable = now
-                self.plant.state.t = 0.0      # scenario times count from the first ENABLE
-        if enabled and self.codec.stats.sequence_breaks != breaks:
-            self.drive.fault(FaultCode.COUNTER_CONFLICT)   # two senders on DRIVE_CMD: latched
-        if isinstance(f, (DriveCmd, Rejection)):
-            return f
-        return None
+        command()
+        if self.drive.state == RigState.ENABLED and not enabled and self.t_enable is None:
+            self.t_enable = time.monotonic()
+            self.plant.state.t = 0.0
+
+    def _on_frame(self, msg: can.Message, now: float) -> str | None:
+        """"sync", "command" (a drive command applied now) or None."""
+        if msg.is_error_frame:
+            return None
+        if self.sync_on and msg.arbitration_id == self.sync_id and not msg.is_extended_id:
+            self.syncs += 1
+            return "sync"
+        node = self._route.get(msg.arbitration_id)
+        if node is None:
+            self.frames_ignored += 1
+            return None
+        return "command" if node.on_frame(msg, now) else None
 
     def _step_plant(self, dt: float) -> None:
         st = self.plant.state
@@ -143,12 +154,19 @@ class RigProcess:
         inj = self.run_cfg.inject_fault_at
         if inj is not None and not self._injected and self.t_enable is not None and self.plant.state.t >= inj:
             self._injected = True             # once: a FAULT_RESET clears it for good
-            self.drive.fault(FaultCode.INJECTED)
+            if self.run_cfg.inject_fault == "heartbeat":
+                self.heartbeat_lost = True
+            else:
+                self.drive.fault(FaultCode.INJECTED)
+
+    def _periodic(self, now: float) -> None:
+        for n in self.nodes:
+            n.periodic(now)
 
     # -- loops ---------------------------------------------------------------
     def run(self) -> dict:
         self.camera.update(0.0, self.plant.state.theta)
-        self._send_status()
+        self._periodic(time.monotonic())
         rt = None if self.run_cfg.lockstep else apply_realtime(self.exp.realtime)
         self.realtime_report = rt.report if rt else []
         t_start = time.monotonic()
@@ -169,47 +187,72 @@ class RigProcess:
         d = self.run_cfg.duration
         return self.stop_requested or (d is not None and now - t_start >= d)
 
+    def _lockstep_step(self, was_enabled: bool) -> None:
+        """One control period: the plant advances only while the drive was ENABLED before and after
+        the command (the enabling commands themselves do not step), then the answer goes out."""
+        new = None
+        if was_enabled and self.drive.state == RigState.ENABLED:
+            self._step_plant(self.exp.dt)
+            new = self.camera.update(self.plant.state.t, self.plant.state.theta)
+        self._status_if_changed()
+        self._publish(new if not self.sync_on else (new or self.camera.latest), self.sync_on)
+
     def _run_lockstep(self, t_start: float) -> None:
-        dt = self.exp.dt
         started = False
         next_hello = 0.0
-        steps_per_status = max(1, round(self.run_cfg.status_period_s / dt))
+        steps_per_status = max(1, round(self.run_cfg.status_period_s / self.exp.dt))
+        was_enabled = False
         while True:
             now = time.monotonic()
             if self._expired(t_start, now):
                 return
-            if not started and now >= next_hello:     # handshake: the first measurement, until answered
-                self._send_psd(self.camera.latest)
-                self._send_encoder()
-                self._send_status()
+            if not started and not self.sync_on and now >= next_hello:   # handshake: the first measurement
+                for n in self.nodes:
+                    n.handshake()
                 next_hello = now + self.run_cfg.handshake_period_s
+            self._periodic(now)
             msg = self._rx.recv(0.02)
             if msg is None:
                 continue
-            f = self._on_frame(msg, time.monotonic())
-            if not isinstance(f, DriveCmd):
+            if not self.sync_on:
+                was_enabled = self.drive.state == RigState.ENABLED
+            ev = self._on_frame(msg, time.monotonic())
+            if ev == "sync":
+                started = True
+                was_enabled = self.drive.state == RigState.ENABLED
+                for n in self.nodes:
+                    n.on_sync(now)
+                self._lockstep_step(was_enabled)
+            elif ev == "command" and not self.sync_on:
+                started = True
+                self._lockstep_step(was_enabled)
+            else:
                 continue
-            started = True
-            new = None
-            if self.drive.state == RigState.ENABLED:
-                self._step_plant(dt)
-                new = self.camera.update(self.plant.state.t, self.plant.state.theta)
-            if new is not None:
-                self._send_psd(new)
-            self._status_if_changed()
-            self._send_encoder()
             if self.steps % steps_per_status == 0:
-                self._send_status()
                 self._publish_state()
 
     def _run_realtime(self, t_start: float) -> None:
+        """The plant follows the wall clock in steps of the encoder period. With SYNC, a SYNC also
+        advances the plant to its arrival, applies the command received before it and samples, so
+        the controller's sample is never older than the SYNC that asked for it."""
         period = 1.0 / self.exp.encoder.rate_hz
         spin = self.exp.realtime.spin_us * 1e-6
         next_status = t_start
         k = 0
+        self._t_plant = t_start
         while True:
             deadline = t_start + k * period
-            now = wait_until(deadline, spin)
+            if self.sync_on:
+                # wait in recv, not in sleep: a SYNC is answered when it arrives, whatever the phase
+                # between this clock and the controller's
+                now = time.monotonic()
+                while now < deadline:
+                    msg = self._rx.recv(deadline - now)
+                    now = time.monotonic()
+                    if msg is not None:
+                        self._take(msg, now)
+            else:
+                now = wait_until(deadline, spin)
             if self._expired(t_start, now):
                 return
             if now - deadline > period:
@@ -218,28 +261,52 @@ class RigProcess:
                 msg = self._rx.recv(0.0)
                 if msg is None:
                     break
-                self._on_frame(msg, now)
+                self._take(msg, time.monotonic())
             self.drive.check_watchdog(now)
-            if k > 0 and self.t_enable is not None:
-                # at rest until the first ENABLE (as in lockstep): scenario disturbances count from
-                # it, and must not push a trolley nobody controls yet
-                self._step_plant(period)
-            sample = self.camera.update(k * period, self.plant.state.theta)
-            if sample is not None:
-                self._send_psd(sample)
+            if self.sync_on:
+                self._advance_to(now)
+                sample = None
+            else:
+                if k > 0 and self.t_enable is not None:
+                    # at rest until the first ENABLE (as in lockstep): scenario disturbances count from
+                    # it, and must not push a trolley nobody controls yet
+                    self._step_plant(period)
+                sample = self.camera.update(k * period, self.plant.state.theta)
             self._status_if_changed()
-            self._send_encoder()
+            if not self.sync_on:
+                self._publish(sample, False)
+            self._periodic(now)
             if now >= next_status:
-                self._send_status()
                 self._publish_state()
                 next_status += self.run_cfg.status_period_s
             k += 1
 
+    def _take(self, msg: can.Message, t: float) -> None:
+        """Real time: one received frame; a SYNC advances the plant to now, applies the pending
+        command and samples at once."""
+        if self._on_frame(msg, t) == "sync":
+            self._advance_to(t)
+            for n in self.nodes:
+                n.on_sync(t)
+            self._status_if_changed()
+            self._publish(self.camera.latest, True)
+
+    def _advance_to(self, t: float) -> None:
+        """Sync mode: integrate the plant up to wall time `t` (at rest before the first ENABLE) and
+        let the camera sample on its own clock."""
+        dt = t - self._t_plant
+        if dt <= 0:
+            return
+        self._t_plant = t
+        if self.t_enable is not None:
+            self._step_plant(min(dt, 0.05))            # a stalled rig does not leap: at most 50 ms at once
+        self.camera.update(t - self.t_enable if self.t_enable is not None else 0.0, self.plant.state.theta)
+
     def summary(self, wall: float) -> dict:
         cost = sorted(self.step_cost_ns)
-        s = self.codec.stats
-        return {
+        out = {
             "mode": "lockstep" if self.run_cfg.lockstep else "realtime",
+            "sync": self.sync_on, "syncs": self.syncs,
             "wall_s": round(wall, 3),
             "plant_steps": self.steps,
             "encoder_frames": self.encoder_frames,
@@ -247,22 +314,25 @@ class RigProcess:
             "overruns": self.overruns,
             "step_cost_us_median": round(statistics.median(cost) / 1000, 2) if cost else None,
             "step_cost_us_p99": round(cost[int(0.99 * (len(cost) - 1))] / 1000, 2) if cost else None,
-            "frames_accepted": s.accepted,
-            "frames_rejected": dict(s.rejected),
-            "frames_lost": s.lost,
-            "frames_ignored": s.ignored,
+            "frames_accepted": 0, "frames_rejected": {}, "frames_lost": 0, "frames_resynced": 0,
+            "stops_out_of_turn": 0, "frames_ignored": self.frames_ignored,
             "send_errors": self.send_errors,
             "bus_tx_dropped": getattr(self.bus, "tx_dropped", None),   # crane_local: copies a stalled peer missed
             "recv_errors": self._rx.count,
             "last_recv_error": self._rx.last,
-            "frames_resynced": s.resyncs,
-            "stops_out_of_turn": s.stops_out_of_turn,
             "final_state": RigState(self.drive.state).name,
             "state_at_exit": self.state_at_exit,
             "last_command_flags": self.last_flags,
             "realtime": self.realtime_report,
             "fault_code": FaultCode(self.drive.fault_code).name,
+            "devices": {type(n).__name__: n.stats() for n in self.nodes},
         }
+        for n in self.nodes:                      # the drive node's frame counts at the top, as before
+            if n.drive:
+                for k, v in n.stats().items():
+                    if k in out and k != "frames_ignored":
+                        out[k] = v
+        return out
 
 
 def serve(exp: ExperimentConfig, run: RigRunConfig, bus: can.BusABC, out=print) -> dict:

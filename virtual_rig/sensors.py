@@ -37,11 +37,6 @@ def encoder_counts(cfg: EncoderConfig, crank_angle: float) -> int:
     return math.floor(crank_angle / cfg.rad_per_count + 0.5)
 
 
-def measured_crank_angle(cfg: EncoderConfig, crank_angle: float) -> float:
-    """The crank angle a device backend reports for `crank_angle` [rad]: quantised to whole counts."""
-    return encoder_counts(cfg, crank_angle) * cfg.rad_per_count
-
-
 @dataclass(frozen=True)
 class PsdConfig:
     rate_hz: float = 1000.0         # camera frame rate

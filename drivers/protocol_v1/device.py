@@ -8,13 +8,12 @@ a replayed or out-of-sequence rig frame, or a DRIVE_CMD this node did not send, 
 from __future__ import annotations
 
 import math
-import time
 
 import can
 
 from drivers.device import Device, DriveCommand, DriveState, Port, Reading, Sample, rad_per_count
 from drivers.protocol_v1.codec import (Codec, DriveFlags, EncoderFrame, EncoderStatus, FaultCode, PsdFrame, PsdStatus,
-                                       Reason, Rejection, RigState, RigStatusFrame)
+                                       Reason, Rejection, RigState, RigStatusFrame, quantise_current)
 
 
 def _flags(cmd: DriveCommand) -> int:
@@ -34,7 +33,6 @@ def fault_text(code: int) -> str:
 
 class ProtocolV1Device(Device):
     name = "protocol_v1"
-    roles = frozenset({"drive", "sway_sensor"})
 
     def __init__(self, exp, port: Port, lockstep: bool = False):
         p = exp.protocol
@@ -75,7 +73,7 @@ class ProtocolV1Device(Device):
         elif t is Rejection:
             self.rejections = (self.rejections + [f])[-8:]
 
-    def update(self, r: Reading, roles: frozenset[str]) -> None:
+    def update(self, r: Reading, roles: frozenset[str], now: float) -> None:
         if "sway_sensor" in roles:
             r.sway_angle = self._sway
         if "drive" not in roles:
@@ -127,11 +125,12 @@ class ProtocolV1Device(Device):
     def forget_sequences(self) -> None:
         self.codec.forget_sequences()
 
-    def stop(self) -> None:
-        """QUICK_STOP then plain disable (the rig ramps the motor down, then brakes)."""
-        self.command(DriveCommand(quick_stop=True), -1)
-        time.sleep(0.002)        # the rig sees the QUICK_STOP on its own tick before the disable
-        self.command(DriveCommand(), -1)
+    @classmethod
+    def measurement_model(cls, exp) -> dict:
+        rpc = rad_per_count(exp.encoder.counts_per_rev, exp.encoder.gear_ratio)
+        return {"crank_angle": lambda q: math.floor(q / rpc + 0.5) * rpc,     # whole counts (ENCODER bytes 0-3)
+                "current": quantise_current,                                  # whole mA (DRIVE_CMD bytes 0-1)
+                "sway_angle": lambda th: th}                                  # the camera's urad pass unchanged
 
     def stats(self) -> dict:
         st = self.codec.stats

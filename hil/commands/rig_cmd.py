@@ -15,6 +15,9 @@ def add_subparser(sub) -> None:
     p.add_argument("--lockstep", action="store_true", help="advance one control period per DRIVE_CMD")
     p.add_argument("--watchdog-ms", type=float, help="drive watchdog [ms] (real-time; default drive.watchdog_ms, 20)")
     p.add_argument("--inject-fault-at", type=float, metavar="S", help="latch an INJECTED fault S s after ENABLE")
+    p.add_argument("--inject-fault", choices=("drive", "heartbeat"), default="drive",
+                   help="what fails at --inject-fault-at: the drive (FAULT, EMCY on CiA 402) or, on an emulated "
+                        "CiA 402 drive, its heartbeat (the node stops sending it)")
     p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S s")
     p.set_defaults(func=run)
 
@@ -22,7 +25,8 @@ def add_subparser(sub) -> None:
 def run(args) -> int:
     exp = config_from_args(args, {"drive": {"watchdog_ms": args.watchdog_ms}} if args.watchdog_ms is not None else None)
     bus_kw = resolve(bus_config_from_args(args))
-    run_cfg = RigRunConfig(lockstep=args.lockstep, inject_fault_at=args.inject_fault_at, duration=args.duration)
+    run_cfg = RigRunConfig(lockstep=args.lockstep, inject_fault_at=args.inject_fault_at,
+                           inject_fault=args.inject_fault, duration=args.duration)
     bus = open_bus(bus_config_from_args(args))
     print(f"rig: {'lockstep' if args.lockstep else 'real-time'} on {describe(bus_kw)}, scenario '{exp.scenario}'",
           flush=True)

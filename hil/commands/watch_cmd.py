@@ -43,7 +43,8 @@ def run(args) -> int:
         except ValueError:
             payload = {"undecodable": s.payload.to_bytes().hex()}
         if args.raw:
-            print(raw_line(k, payload), flush=True)
+            with lock:          # Zenoh calls back from several threads: one whole line at a time
+                print(raw_line(k, payload), flush=True)
         else:
             with lock:
                 state.on_sample(k, payload)
@@ -51,7 +52,8 @@ def run(args) -> int:
     def on_live(s):
         k, alive = str(s.key_expr), s.kind == zenoh.SampleKind.PUT
         if args.raw:
-            print(raw_line(k, liveliness="PUT" if alive else "DELETE"), flush=True)
+            with lock:
+                print(raw_line(k, liveliness="PUT" if alive else "DELETE"), flush=True)
         else:
             with lock:
                 state.on_liveliness(k, alive)

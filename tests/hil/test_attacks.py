@@ -127,7 +127,7 @@ def test_junk_datagrams_and_unpackable_frames_crash_neither_process(start_proces
     frames = list(can.LogReader(str(tmp_path / "j" / "bus.log")))
     cmds = [m for m in frames if m.arbitration_id == PROTO.drive_cmd_id]
     assert all(not m.is_rx for m in cmds)
-    assert len(cmds) == res["cycles"] + 3           # + the first disabled command, QUICK_STOP, disable
+    assert len(cmds) == res["cycles"] + 4           # + the first disabled command, the enable, QUICK_STOP, disable
     ts = [m.timestamp for m in frames]
     assert all(b >= a for a, b in zip(ts, ts[1:]))   # monotonic: can.player replays it in order
 

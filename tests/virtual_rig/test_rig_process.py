@@ -31,6 +31,7 @@ def lockstep_run(start_process, bus_args, test_bus, steps=300, current=10.0):
     rig = start_rig(start_process, bus_args, "--lockstep", "--scenario", "nominal")
     link = RawLink(test_bus)
     first_contact(link)
+    lockstep_exchange(link, 0.0, ENABLE, 0)           # enables; the plant steps only while enabled before and after
     trace = []
     for k in range(steps):
         f = lockstep_exchange(link, current if k < steps // 2 else -current, ENABLE, k)
@@ -120,7 +121,7 @@ def test_junk_flood_does_not_stop_the_rig_serving_a_valid_controller(start_proce
         lockstep_exchange(link, 1.0, ENABLE, k)
     rig.stop()
     s = rig.summary()
-    assert s["plant_steps"] == 200
+    assert s["plant_steps"] == 199                  # every command but the enabling one steps
     assert sum(s["frames_rejected"].values()) > 100     # the junk on our ids was seen and rejected
     assert s["final_state"] in ("DISABLED", "ENABLED")
 
@@ -171,7 +172,7 @@ def test_rig_memory_stays_flat_over_a_long_lockstep_run(start_process, bus_args,
         if k in (10_000, 60_000):
             marks[k] = _vm_kb(rig.p.pid)
     rig.stop()
-    assert rig.summary()["plant_steps"] == 60_001
+    assert rig.summary()["plant_steps"] == 60_000     # every command but the enabling one steps
     grow = marks[60_000]["VmRSS"] - marks[10_000]["VmRSS"]
     print(f"FIGURE rig memory: {marks}")
     assert grow < 1024, marks

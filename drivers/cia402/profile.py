@@ -1,0 +1,150 @@
+"""CiA 402 (CANopen drives and motion control) as far as a torque-commanded axis needs it:
+statusword decoding, controlword commands, the drive's state machine, and the objects used.
+Pure: shared by the controller's backend (drivers/cia402/device.py) and the virtual rig's emulated
+drive (virtual_rig/cia402_node.py), so both read the standard the same way.
+"""
+from __future__ import annotations
+
+import enum
+
+
+class State(enum.Enum):
+    NOT_READY = "not ready to switch on"
+    SWITCH_ON_DISABLED = "switch on disabled"
+    READY = "ready to switch on"
+    SWITCHED_ON = "switched on"
+    OPERATION_ENABLED = "operation enabled"
+    QUICK_STOP_ACTIVE = "quick stop active"
+    FAULT_REACTION = "fault reaction active"
+    FAULT = "fault"
+
+
+def decode_statusword(sw: int) -> State:
+    """CiA 402 table of statusword bits 0-3, 5, 6."""
+    if sw & 0x4F == 0x00:
+        return State.NOT_READY
+    if sw & 0x4F == 0x40:
+        return State.SWITCH_ON_DISABLED
+    if sw & 0x6F == 0x21:
+        return State.READY
+    if sw & 0x6F == 0x23:
+        return State.SWITCHED_ON
+    if sw & 0x6F == 0x27:
+        return State.OPERATION_ENABLED
+    if sw & 0x6F == 0x07:
+        return State.QUICK_STOP_ACTIVE
+    if sw & 0x4F == 0x0F:
+        return State.FAULT_REACTION
+    if sw & 0x4F == 0x08:
+        return State.FAULT
+    return State.NOT_READY
+
+
+STATUSWORD = {State.NOT_READY: 0x0000, State.SWITCH_ON_DISABLED: 0x0040, State.READY: 0x0021,
+              State.SWITCHED_ON: 0x0023, State.OPERATION_ENABLED: 0x0027, State.QUICK_STOP_ACTIVE: 0x0007,
+              State.FAULT_REACTION: 0x000F, State.FAULT: 0x0008}
+SW_VOLTAGE_ENABLED = 0x0010
+SW_REMOTE = 0x0200
+SW_TARGET_REACHED = 0x0400
+
+
+class Cw(enum.IntEnum):
+    """Controlword commands (bits 0-3 and 7)."""
+    DISABLE_VOLTAGE = 0x0000
+    QUICK_STOP = 0x0002
+    SHUTDOWN = 0x0006
+    SWITCH_ON = 0x0007
+    ENABLE_OPERATION = 0x000F
+    FAULT_RESET = 0x0080
+
+
+def command_of(cw: int) -> Cw | None:
+    """Which command a controlword gives (fault reset is bit 7's rising edge, checked by the caller)."""
+    if cw & 0x0080:
+        return Cw.FAULT_RESET
+    if cw & 0x0002 == 0:
+        return Cw.DISABLE_VOLTAGE
+    if cw & 0x0006 == 0x0002:
+        return Cw.QUICK_STOP
+    if cw & 0x000F == 0x0006 or cw & 0x000F == 0x000E:
+        return Cw.SHUTDOWN
+    if cw & 0x000F == 0x0007:
+        return Cw.SWITCH_ON
+    if cw & 0x000F == 0x000F:
+        return Cw.ENABLE_OPERATION
+    return None
+
+
+def next_state(state: State, cw: int, prev_cw: int) -> State:
+    """The drive's transition for one controlword (CiA 402 transitions 2-16); faults are entered by
+    the drive itself (transition 13/14), not by a controlword."""
+    cmd = command_of(cw)
+    if state in (State.FAULT, State.FAULT_REACTION):
+        if cmd is Cw.FAULT_RESET and not prev_cw & 0x0080 and state is State.FAULT:
+            return State.SWITCH_ON_DISABLED                                   # 15
+        return state
+    if cmd is Cw.DISABLE_VOLTAGE or cmd is Cw.FAULT_RESET:
+        return State.SWITCH_ON_DISABLED if state is not State.NOT_READY else state   # 7, 9, 10, 12
+    if state is State.QUICK_STOP_ACTIVE:
+        return state           # left by disable voltage (12, above) or by the drive when it has stopped
+    if cmd is Cw.QUICK_STOP:
+        return State.QUICK_STOP_ACTIVE if state is State.OPERATION_ENABLED else State.SWITCH_ON_DISABLED  # 11, 7
+    if cmd is Cw.SHUTDOWN:
+        return State.READY if state in (State.SWITCH_ON_DISABLED, State.READY, State.SWITCHED_ON,
+                                        State.OPERATION_ENABLED) else state              # 2, 6, 8
+    if cmd is Cw.SWITCH_ON:
+        return {State.READY: State.SWITCHED_ON, State.OPERATION_ENABLED: State.SWITCHED_ON}.get(state, state)  # 3, 5
+    if cmd is Cw.ENABLE_OPERATION:
+        return {State.READY: State.READY, State.SWITCHED_ON: State.OPERATION_ENABLED}.get(state, state)  # 4
+    return state
+
+
+def step_towards_enabled(state: State) -> Cw:
+    """The controlword that takes a drive one transition closer to OPERATION ENABLED."""
+    return {State.SWITCH_ON_DISABLED: Cw.SHUTDOWN, State.READY: Cw.SWITCH_ON,
+            State.SWITCHED_ON: Cw.ENABLE_OPERATION, State.OPERATION_ENABLED: Cw.ENABLE_OPERATION}.get(state, Cw.SHUTDOWN)
+
+
+class Mode(enum.IntEnum):
+    """Modes of operation (0x6060) used here, and their bit in supported drive modes (0x6502)."""
+    PROFILE_TORQUE = 4
+    CYCLIC_SYNC_TORQUE = 10
+
+    @property
+    def supported_bit(self) -> int:
+        return {4: 1 << 3, 10: 1 << 9}[self.value]
+
+
+def torque_permille(current: float, rated_current: float) -> int:
+    """Target torque (0x6071, per mille of rated torque, int16) for a motor current [A]; torque is
+    taken proportional to current, so rated current gives rated torque."""
+    v = round(current * 1000.0 / rated_current)
+    return -32768 if v < -32768 else 32767 if v > 32767 else v
+
+
+def current_of_permille(permille: int, rated_current: float) -> float:
+    """The motor current [A] a per-mille torque or current value stands for (0x6071, 0x6078)."""
+    return permille * rated_current / 1000.0
+
+
+# Objects
+CONTROLWORD, STATUSWORD_IDX = 0x6040, 0x6041
+MODES_OF_OPERATION, MODES_DISPLAY = 0x6060, 0x6061
+POSITION_ACTUAL, VELOCITY_ACTUAL = 0x6064, 0x606C
+TARGET_TORQUE, MAX_TORQUE = 0x6071, 0x6072
+MOTOR_RATED_CURRENT, MOTOR_RATED_TORQUE = 0x6075, 0x6076
+TORQUE_ACTUAL, CURRENT_ACTUAL = 0x6077, 0x6078
+SUPPORTED_MODES, ERROR_CODE = 0x6502, 0x603F
+DEVICE_TYPE, HEARTBEAT_TIME, SYNC_COB_ID = 0x1000, 0x1017, 0x1005
+
+# EMCY error codes (CiA 301 / 402) the emulation raises and the backend names
+EMCY_TEXT = {0x0000: "no error", 0x1000: "generic error", 0x2310: "continuous over-current",
+             0x3210: "DC link over-voltage", 0x5000: "device hardware", 0x6010: "software reset (watchdog)",
+             0x7305: "incremental sensor 1 fault", 0x8130: "life guard / heartbeat error",
+             0x8250: "RPDO timeout", 0x8611: "following error", 0xFF00: "manufacturer specific",
+             0xFF01: "travel end stop", 0xFF02: "fault injected by the operator"}
+
+
+def emcy_text(code: int) -> str:
+    t = EMCY_TEXT.get(code) or EMCY_TEXT.get(code & 0xFF00) or "unknown"
+    return f"EMCY 0x{code:04X} ({t})"

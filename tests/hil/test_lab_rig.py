@@ -1,0 +1,103 @@
+"""The CiA 402 drive + DBC sensor path end to end: `hil control` against `hil rig` emulating the
+devices examples/lab.toml names, across processes, in lockstep and in real time."""
+import numpy as np
+import pytest
+
+from hil.config import load_config
+from hil.simulate import run_offline
+from tests.drivers.test_dbc_sensor import LAB
+from tests.hil.test_control import TOLERANT, check_recording_complete, load_run, realtime_only, run_pair, write
+
+# the lab file, with a heartbeat limit a loaded machine (or the emulating VM) cannot trip by starving a process
+LAB_TEXT = LAB.read_text().replace('file = "lab_psd.dbc"', f'file = "{LAB.parent / "lab_psd.dbc"}"')
+SLOW_OK = LAB_TEXT.replace("heartbeat_timeout_ms = 250.0", "heartbeat_timeout_ms = 3000.0")
+
+
+def lab(tmp_path, text=SLOW_OK, extra="") -> str:
+    return write(tmp_path, "lab.toml", text + "\n" + extra)
+
+
+def test_lockstep_case5_through_cia402_and_dbc_is_the_offline_run_bit_for_bit(start_process, bus_args, tmp_path):
+    cfg = lab(tmp_path)
+    ctl, rig = run_pair(start_process, bus_args, tmp_path, "lab", config=cfg)
+    res, data = load_run(tmp_path / "lab")
+    assert ctl.p.returncode == 0 and res["complete"], ctl.output
+    off = run_offline(load_config(cfg), 5)
+    for col, v in off.data.items():
+        assert np.array_equal(data[col], v), col
+    # ... and protocol v1's offline run agrees within the tolerances of the lockstep tests
+    v1 = run_offline(load_config(None), 5).metrics
+    m = res["metrics"]
+    assert abs(m["max_overshoot"] - v1.max_overshoot) < 0.005 and abs(m["steady_state_error"] - v1.steady_state_error) < 0.002
+    assert abs(m["sway_peak_to_peak"] - v1.sway_peak_to_peak) < 0.05
+    dev = res["devices"]
+    assert dev["cia402"]["mode"] == "CYCLIC_SYNC_TORQUE" and dev["cia402"]["heartbeats"] > 0
+    assert dev["dbc"]["frames_accepted"] >= res["cycles"] and sum(res["frames_rejected"].values()) == 0
+    frames = check_recording_complete(tmp_path / "lab", res, data)
+    syncs = [f for f in frames if f.arbitration_id == 0x080 and not f.is_rx]
+    assert len(syncs) >= res["cycles"]
+    s = rig.summary()
+    assert s["devices"]["Cia402Node"]["nmt_state"] == "OPERATIONAL" and s["plant_steps"] == res["cycles"]
+    print(f"FIGURE lab lockstep case 5: overshoot {m['max_overshoot']:.5f} m, SSE {m['steady_state_error']:.6f} m, "
+          f"sway p-p {m['sway_peak_to_peak']:.4f} deg (v1 offline {v1.max_overshoot:.5f} / {v1.steady_state_error:.6f} "
+          f"/ {v1.sway_peak_to_peak:.4f})")
+
+
+def test_injected_drive_fault_is_an_emcy_in_the_stop_reason_and_fault_reset_clears_it(start_process, bus_args, tmp_path):
+    cfg = lab(tmp_path)
+    rig = start_process("rig", *bus_args[0], "--lockstep", "--config", cfg, "--inject-fault-at", "0.3")
+    ctl = start_process("control", *bus_args[0], "--lockstep", "--config", cfg, "--case", "5",
+                        "--run-dir", str(tmp_path / "a"))
+    ctl.p.wait(timeout=600)
+    res, data = load_run(tmp_path / "a")
+    assert not res["complete"] and "rig reports FAULT (EMCY 0xFF02 (fault injected by the operator))" in res["result"]
+    assert 0.29 <= data["time"][-1] <= 0.31
+    check_recording_complete(tmp_path / "a", res, data)
+    again = start_process("control", *bus_args[0], "--lockstep", "--config", cfg, "--case", "5",
+                          "--run-dir", str(tmp_path / "b"))
+    again.p.wait(timeout=600)
+    assert "in FAULT before the run" in load_run(tmp_path / "b")[0]["result"]
+    fixed = start_process("control", *bus_args[0], "--lockstep", "--config", cfg, "--case", "5", "--fault-reset",
+                          "--run-dir", str(tmp_path / "c"))
+    fixed.p.wait(timeout=1200)
+    res_c = load_run(tmp_path / "c")[0]
+    rig.stop()
+    assert res_c["complete"], res_c["result"]
+    assert any(e["kind"] == "fault_reset" for e in res_c["events"])
+
+
+def test_heartbeat_loss_stops_the_run(start_process, bus_args, tmp_path):
+    cfg = lab(tmp_path, LAB_TEXT.replace("heartbeat_timeout_ms = 250.0", "heartbeat_timeout_ms = 400.0"))
+    ctl, rig = run_pair(start_process, bus_args, tmp_path, "hb", config=cfg,
+                        rig_extra=("--inject-fault-at", "0.2", "--inject-fault", "heartbeat"))
+    res, data = load_run(tmp_path / "hb")
+    assert not res["complete"] and "CiA 402 drive node 1: heartbeat lost" in res["result"], res["result"]
+    assert data["time"][-1] > 0.2
+    check_recording_complete(tmp_path / "hb", res, data)
+
+
+def test_rated_current_mismatch_is_refused_at_start_up_naming_the_field(start_process, bus_args, tmp_path):
+    cfg = lab(tmp_path, SLOW_OK.replace("rated_current = 30.0", "rated_current = 20.0"))
+    ctl, rig = run_pair(start_process, bus_args, tmp_path, "rc", config=cfg, timeout=120)
+    assert ctl.p.returncode == 2, ctl.output
+    res = load_run(tmp_path / "rc")[0]
+    assert "device.cia402.rated_current = 20.0 A, but the drive's motor rated current (0x6075) is 30000 mA" in res["result"]
+    assert res["cycles"] == 0
+
+
+def test_realtime_case5_through_cia402_and_dbc(start_process, bus_args, tmp_path):
+    realtime_only(bus_args)
+    cfg = lab(tmp_path, extra=TOLERANT)
+    ctl, rig = run_pair(start_process, bus_args, tmp_path, "rt", config=cfg, lockstep=False)
+    res, data = load_run(tmp_path / "rt")
+    if not res["complete"]:
+        pytest.skip(f"the host starved the real-time run: {res['result']}")
+    off = run_offline(load_config(cfg), 5).metrics
+    m = res["metrics"]
+    assert abs(m["max_overshoot"] - off.max_overshoot) < 0.005
+    assert abs(m["steady_state_error"] - off.steady_state_error) < 0.002
+    assert abs(m["sway_peak_to_peak"] - off.sway_peak_to_peak) < 0.05
+    lat = res["timing"]["latency_us"]
+    assert lat["measured"] > 0.9 * res["cycles"]
+    print(f"FIGURE lab realtime case 5: sway p-p {m['sway_peak_to_peak']:.4f} deg, chattering "
+          f"{m['current_total_variation']:.0f} A/s, SYNC->TPDO latency median {lat['median']} us")
