@@ -300,7 +300,7 @@ class Cia402Drive(Device):
         elif cmd.fault_reset:
             cw = 0 if self._last_cw & 0x80 else int(Cw.FAULT_RESET)     # a rising edge each second call
         elif not cmd.enable:
-            cw = int(Cw.SHUTDOWN)
+            cw = int(Cw.DISABLE_VOLTAGE)      # to SWITCH ON DISABLED: no torque, power stage off
         else:
             cw = int(p402.step_towards_enabled(state))
             if state is State.OPERATION_ENABLED:

@@ -25,10 +25,15 @@ def add_subparser(sub) -> None:
     p.add_argument("--run-dir", help="folder for the recording (default runs/<time>-case<N>, made unique)")
     p.add_argument("--force", action="store_true", help="reuse a non-empty --run-dir, overwriting its files")
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
+    p.add_argument("--dry-run", action="store_true",
+                   help="bring the devices up and print their decoded values live, never enabling the drive "
+                        "(until Ctrl-C, or --duration s); nothing is recorded")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    if args.dry_run:
+        return dry_run_cmd(args)
     over = {}
     if args.duration is not None:
         over["trajectory"] = {"duration": args.duration}
@@ -51,4 +56,26 @@ def run(args) -> int:
                            bus, run_dir, out=lambda s: print(s, flush=True), progress=not args.no_progress,
                            channel=str(kw.get("channel", "can0")).replace(" ", "_"))
     finally:
+        bus.shutdown()
+
+
+def dry_run_cmd(args) -> int:
+    import signal
+
+    from drivers.device import open_devices
+    from hil.bringup import dry_run
+    over = {"control_rate_hz": args.rate} if args.rate is not None else {}
+    exp = config_from_args(args, over)
+    bus_cfg = bus_config_from_args(args)
+    kw = resolve(bus_cfg)
+    bus = open_bus(bus_cfg)
+    stopped: list[str] = []
+    old = {s: signal.signal(s, lambda n, f: stopped.append(signal.Signals(n).name)) for s in (signal.SIGINT, signal.SIGTERM)}
+    print(f"control --dry-run on {describe(kw)}: the drive is never enabled", flush=True)
+    try:
+        devices = open_devices(bus, exp)
+        return dry_run(exp, devices, args.duration, out=lambda s: print(s, flush=True), stop=lambda: bool(stopped))
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
         bus.shutdown()

@@ -1,0 +1,161 @@
+"""Bring-up of a real rig: `hil control --dry-run` and `hil scan`.
+
+Dry run: everything a run does except enabling the drive. The backends are started (NMT, SDO, PDO
+mapping), the loop runs at the control rate sending only *disabled* drive commands (and SYNC
+where configured), and the decoded values are printed live, with what the safety supervisor
+would say, so wiring, signs and scaling can be checked with the drive off.
+
+Scan: listens without sending anything and lists what is on the bus: identifiers with their rates
+and lengths, CANopen nodes by heartbeat (with NMT state), and values decoded with the DBC files
+given (protocol v1's crane.dbc always), for a first look at an unknown rig.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import can
+
+from controller.linkage import Linkage
+from drivers.device import DISABLE, DeviceError, DeviceSet, DriveState
+from hil.realtime import wait_until
+from hil.supervisor import Supervisor
+
+
+def dry_run(exp, devices: DeviceSet, duration: float | None, out=print, stop=lambda: False,
+            print_every_s: float = 0.2) -> int:
+    """Returns 0 after `duration` s (None: until `stop()`), 2 if the devices do not come up, 3 if the
+    supervisor still objects at the end. The drive is never sent an enable."""
+    n = exp.controller.nominal
+    lk = Linkage(n.l1, n.l2)
+    sup = Supervisor(exp.safety, lk, exp.dt)
+    try:
+        devices.start(time.monotonic() + exp.safety.first_contact_timeout_s)
+    except DeviceError as exc:
+        out(f"dry-run: device start-up failed: {exc}")
+        return 2
+    out(f"dry-run: devices up ({exp.device.drive} drive, {exp.device.sway_sensor} sway sensor"
+        f"{', SYNC 0x%03X' % exp.device.sync.cob_id if exp.device.sync.enabled else ''}); the drive stays "
+        "disabled. Move the trolley and the load by hand and check signs and scale.")
+    period = exp.dt
+    t0 = time.monotonic()
+    k, next_print, verdict = 0, t0, "no samples yet"
+    try:
+        while not stop() and (duration is None or time.monotonic() - t0 < duration):
+            now = wait_until(t0 + k * period, 0.0)
+            devices.poll(now)
+            devices.command(DISABLE)                  # disabled, never anything else (SYNC follows)
+            r = devices.read(now)
+            if r.crank_angle.count and r.sway_angle.count:
+                verdict = sup.check(r, now, running=False) or "ok"
+            else:
+                verdict = "waiting for samples"
+            if r.drive_state is DriveState.ENABLED:
+                verdict = "THE DRIVE REPORTS ENABLED during a dry run: something else is commanding it"
+            if now >= next_print:
+                out(dry_run_line(now - t0, r, lk, verdict))
+                next_print += print_every_s
+            k += 1
+    finally:
+        devices.stop()
+    out(f"dry-run: {k} cycles; supervisor at the end: {verdict}")
+    return 0 if verdict == "ok" else 3
+
+
+def dry_run_line(t: float, r, lk: Linkage, verdict: str) -> str:
+    q, th = r.crank_angle, r.sway_angle
+    x = lk.position(q.value) if q.count else math.nan
+    cur = "" if math.isnan(r.measured_current) else f"  measured_current {r.measured_current:+.3f} A"
+    return (f"dry-run t={t:6.2f} s  crank_angle {math.degrees(q.value):+9.3f} deg  trolley_position {x:.4f} m  "
+            f"sway_angle {math.degrees(th.value):+7.3f} deg ({'valid' if th.valid else 'NOT VALID'})  "
+            f"drive {r.drive_state.value}{cur}  samples {q.count}/{th.count}  supervisor: {verdict}")
+
+
+# --- scan ------------------------------------------------------------------------
+
+NMT = {0x00: "BOOT-UP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
+
+
+def scan(bus: can.BusABC, duration: float, dbc_files: list[Path], out=print) -> dict:
+    """Listen for `duration` s (sending nothing); print and return what was seen."""
+    import cantools
+    dbs = []
+    for f in dbc_files:
+        try:
+            dbs.append(cantools.database.load_file(str(f)))
+        except Exception as exc:
+            out(f"scan: {f}: cannot be loaded ({exc}); decoding without it")
+    seen: dict[tuple[int, bool], dict] = {}
+    errors = 0
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < duration:
+        try:
+            msg = bus.recv(0.05)
+        except (can.CanError, OSError, ValueError):
+            errors += 1
+            continue
+        if msg is None:
+            continue
+        if msg.is_error_frame:
+            errors += 1
+            continue
+        key = (msg.arbitration_id, msg.is_extended_id)
+        e = seen.setdefault(key, {"count": 0, "dlcs": set(), "first": time.monotonic()})
+        e["count"] += 1
+        e["dlcs"].add(len(msg.data))
+        e["last"] = bytes(msg.data)
+        e["t_last"] = time.monotonic()
+    wall = time.monotonic() - t0
+    rows = []
+    for (cid, ext), e in sorted(seen.items()):
+        name, decoded = _decode(dbs, cid, ext, e["last"])
+        note = _canopen_note(cid, ext, e["last"])
+        rows.append({"id": f"0x{cid:08X}" if ext else f"0x{cid:03X}", "frames": e["count"],
+                     "rate_hz": round(e["count"] / wall, 1), "dlc": sorted(e["dlcs"]), "last": e["last"].hex(),
+                     "message": name, "decoded": decoded, "canopen": note})
+    nodes = {r["canopen"].split()[1]: r["canopen"] for r in rows if r["canopen"].startswith("node ")}
+    out(f"scan: {wall:.1f} s, {sum(e['count'] for e in seen.values())} frames, {len(rows)} identifiers, "
+        f"{errors} error frames or receive errors; nothing was sent")
+    for r in rows:
+        extra = f"  {r['message']}: {r['decoded']}" if r["message"] else ""
+        co = f"  [{r['canopen']}]" if r["canopen"] else ""
+        out(f"  {r['id']:>10}  {r['rate_hz']:8.1f} Hz  dlc {','.join(map(str, r['dlc']))}  {r['last']:<16}{co}{extra}")
+    if nodes:
+        out("CANopen nodes by heartbeat: " + "; ".join(sorted(nodes.values())))
+    return {"wall_s": round(wall, 2), "identifiers": rows, "errors": errors}
+
+
+def _decode(dbs, cid: int, ext: bool, data: bytes) -> tuple[str, str]:
+    for db in dbs:
+        try:
+            m = db.get_message_by_frame_id(cid)
+        except KeyError:
+            continue
+        if m.is_extended_frame != ext:
+            continue
+        try:
+            vals = m.decode(data, decode_choices=True)
+        except Exception as exc:
+            return m.name, f"(does not decode: {exc})"
+        return m.name, ", ".join(f"{k}={v:g}" if isinstance(v, (int, float)) else f"{k}={v}" for k, v in vals.items())
+    return "", ""
+
+
+def _canopen_note(cid: int, ext: bool, data: bytes) -> str:
+    """What a frame is in CANopen's pre-defined connection set (a guess from the identifier)."""
+    if ext:
+        return ""
+    fn, node = cid >> 7, cid & 0x7F
+    if cid == 0x000:
+        return "NMT command"
+    if cid == 0x080:
+        return "SYNC"
+    if fn == 0xE and node and len(data) == 1:
+        return f"node {node} heartbeat, {NMT.get(data[0] & 0x7F, hex(data[0]))}"
+    if fn == 0x1 and node and len(data) == 8:
+        return f"EMCY of node {node}, code 0x{data[0] | data[1] << 8:04X}"
+    names = {0x3: "TPDO1", 0x4: "RPDO1", 0x5: "TPDO2", 0x6: "RPDO2", 0xB: "SDO response", 0xC: "SDO request"}
+    if fn in names and node:
+        return f"{names[fn]} of node {node}?"
+    return ""

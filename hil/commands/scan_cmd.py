@@ -1,0 +1,41 @@
+"""`hil scan`: list what is on the bus without sending anything (hil/bringup.py)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
+from hil.commands.common import add_config_options, config_from_args
+
+CRANE_DBC = Path(__file__).resolve().parents[2] / "drivers" / "crane.dbc"
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("scan", help="listen and list the bus: identifiers, rates, CANopen nodes, DBC-decoded values")
+    add_bus_options(p)
+    add_config_options(p)
+    p.add_argument("--duration", type=float, default=3.0, metavar="S", help="how long to listen (default 3 s)")
+    p.add_argument("--dbc", action="append", default=[], metavar="FILE",
+                   help="decode with this DBC too (repeatable); [device.dbc] file and crane.dbc are always used")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON line at the end")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from hil.bringup import scan
+    exp = config_from_args(args)
+    dbcs = [Path(f) for f in args.dbc]
+    if exp.device.dbc.file:
+        dbcs.append(Path(exp.device.dbc.file))
+    dbcs.append(CRANE_DBC)
+    bus_cfg = bus_config_from_args(args)
+    kw = resolve(bus_cfg)
+    bus = open_bus(bus_cfg)
+    print(f"scan: listening on {describe(kw)} for {args.duration:g} s", flush=True)
+    try:
+        res = scan(bus, args.duration, dbcs, out=lambda s: print(s, flush=True))
+    finally:
+        bus.shutdown()
+    if args.json:
+        print(json.dumps(res))
+    return 0

@@ -1,0 +1,82 @@
+"""Bring-up against the virtual rig: `hil control --dry-run` never enables the drive and shows the
+decoded values; `hil scan` lists the bus without sending."""
+import re
+import struct
+import threading
+
+import pytest
+
+from drivers.bus import open_bus
+from drivers.cia402.profile import Cw, command_of
+from drivers.protocol_v1.codec import DriveFlags, ProtocolConfig
+from tests.hil.test_lab_rig import SLOW_OK
+from tests.hil.test_control import write
+
+
+class Sniffer:
+    """A second node on the bus that records every frame it sees."""
+
+    def __init__(self, cfg):
+        self.bus = open_bus(cfg)
+        self.frames, self._stop = [], threading.Event()
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            m = self.bus.recv(0.05)
+            if m is not None:
+                self.frames.append(m)
+
+    def close(self):
+        self._stop.set()
+        self.t.join(5)
+        self.bus.shutdown()
+        return self.frames
+
+
+@pytest.mark.parametrize("profile", ["protocol_v1", "lab"])
+def test_dry_run_shows_the_rig_and_never_enables_the_drive(start_process, bus_args, tmp_path, profile):
+    cfg = write(tmp_path, "c.toml", SLOW_OK if profile == "lab" else "")
+    sniff = Sniffer(bus_args[1])
+    rig = start_process("rig", *bus_args[0], "--config", cfg, "--no-telemetry")
+    ctl = start_process("control", *bus_args[0], "--config", cfg, "--dry-run", "--duration", "2")
+    ctl.p.wait(timeout=120)
+    ctl.stop()
+    rig.stop()
+    frames = sniff.close()
+    lines = [s for s in ctl.lines if s.startswith("dry-run t=")]
+    assert ctl.p.returncode == 0 and lines, ctl.output
+    last = lines[-1]
+    x = float(re.search(r"trolley_position (\S+) m", last).group(1))
+    assert abs(x - 0.3) < 1e-3                                # the rig's initial position, through eq. (12)
+    assert "(valid)" in last and "drive disabled" in last and "supervisor: ok" in last
+    assert rig.summary()["state_at_exit"] == "DISABLED"
+    if profile == "lab":
+        rpdos = [struct.unpack("<Hh", m.data) for m in frames if m.arbitration_id == 0x201]
+        # disable voltage (and the quick stop of the exit path), zero torque: never a step towards enabled
+        assert rpdos and all(command_of(cw) in (Cw.DISABLE_VOLTAGE, Cw.QUICK_STOP) and torque == 0 for cw, torque in rpdos)
+        assert sum(m.arbitration_id == 0x080 for m in frames) > 100               # SYNC at the control rate
+    else:
+        cmds = [m for m in frames if m.arbitration_id == ProtocolConfig().drive_cmd_id]
+        assert cmds and all(not m.data[2] & DriveFlags.ENABLE for m in cmds)
+    print(f"FIGURE dry run {profile}: {len(lines)} lines, last: {last}")
+
+
+def test_scan_lists_the_lab_rig_without_sending(start_process, bus_args, tmp_path):
+    cfg = write(tmp_path, "c.toml", SLOW_OK)
+    rig = start_process("rig", *bus_args[0], "--config", cfg, "--no-telemetry")
+    # a dry run brings the drive up (heartbeats) and makes the nodes talk (SYNC), for the scan to see
+    ctl = start_process("control", *bus_args[0], "--config", cfg, "--dry-run", "--duration", "6")
+    ctl.wait_line(lambda s: s.startswith("dry-run t="), timeout=60)
+    scan = start_process("scan", *bus_args[0], "--config", cfg, "--duration", "2", "--json")
+    scan.p.wait(timeout=60)
+    ctl.p.wait(timeout=60)
+    scan.stop()
+    ctl.stop()
+    rig.stop()
+    out = scan.output
+    assert scan.p.returncode == 0, out
+    assert "node 1 heartbeat, OPERATIONAL" in out
+    assert re.search(r"0x2A5 +\d+\.\d Hz .*PSD_CAMERA: .*SwayAngle=", out), out
+    assert "nothing was sent" in out
