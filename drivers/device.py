@@ -150,6 +150,9 @@ class DeviceError(Exception):
 
 
 EXTENDED = 1 << 31
+# linux/can/error.h: error frame classes (in the identifier) and controller status (data byte 1)
+CAN_ERR_CRTL, CAN_ERR_BUSOFF = 0x004, 0x040
+CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE = 0x10, 0x20
 
 
 def rad_per_count(counts_per_rev: int, gear_ratio: float) -> float:
@@ -215,6 +218,10 @@ class DeviceSet:
         self.frames_ignored = 0            # frames with identifiers no backend owns
         self.reading = Reading()
         self.sync_cob_id: int | None = None   # set by open_devices from [device.sync]
+        self.error_frames = 0
+        self.bus_fault: str | None = None     # bus-off or error-passive seen in an error frame
+        self._reads = 0
+        self._bus_state_alarm: str | None = None
         self._last_keepalive = -math.inf
 
     # -- receive ------------------------------------------------------------------
@@ -223,7 +230,7 @@ class DeviceSet:
 
     def handle(self, msg: can.Message, now: float) -> None:
         if msg.is_error_frame:
-            self.reading.alarm = self.reading.alarm or "CAN error frame received"
+            self._on_error_frame(msg)
             return
         key = msg.arbitration_id | (EXTENDED if msg.is_extended_id else 0)
         dev = self._route.get(key)
@@ -233,6 +240,28 @@ class DeviceSet:
             self.frames_ignored += 1
             return
         dev.handle(msg, now)
+
+    def _on_error_frame(self, msg: can.Message) -> None:
+        """SocketCAN's error frame classes (linux/can/error.h): count all; bus-off and error-passive
+        are the bus failing, and stop the run."""
+        self.error_frames += 1
+        cls, d = msg.arbitration_id, bytes(msg.data) + bytes(8)
+        if cls & CAN_ERR_BUSOFF:
+            self.bus_fault = self.bus_fault or f"CAN bus-off (error frame class 0x{cls:X})"
+        elif cls & CAN_ERR_CRTL and d[1] & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
+            side = "tx" if d[1] & CAN_ERR_CRTL_TX_PASSIVE else "rx"
+            self.bus_fault = self.bus_fault or f"CAN controller error-passive ({side}; error frame 0x{cls:X}, 0x{d[1]:02X})"
+
+    def _bus_alarm(self) -> str | None:
+        if self.bus_fault:
+            return self.bus_fault
+        state = getattr(self.bus, "state", None)      # interfaces that report it (pcan, kvaser, ...)
+        if state in (can.BusState.ERROR, can.BusState.PASSIVE):
+            return f"CAN bus state {state.name} reported by the interface"
+        if self.port.send_errors:
+            return (f"CAN send failed {self.port.send_errors} time(s) (last: {self.port.last_send_error}): "
+                    "a drive command may not have gone out")
+        return None
 
     def poll(self, now: float, timeout: float = 0.0) -> int:
         """Handle what has arrived (waiting up to `timeout` for the first frame), at most max_frames."""
@@ -249,6 +278,11 @@ class DeviceSet:
         r = self.reading
         for d in self.devices:
             d.update(r, self._roles[id(d)], now)
+        if self._reads % 64 == 0 or self.bus_fault or self.port.send_errors:   # bus state: ~16 Hz at 1 kHz
+            self._bus_state_alarm = self._bus_alarm()
+        self._reads += 1
+        if self._bus_state_alarm:
+            r.alarm = r.alarm or self._bus_state_alarm
         return r
 
     # -- command ------------------------------------------------------------------
@@ -311,7 +345,8 @@ class DeviceSet:
     def stats(self) -> dict:
         out = {"frames_ignored": self.frames_ignored, "recv_errors": self.recv_errors,
                "last_recv_error": self.last_recv_error, "send_errors": self.port.send_errors,
-               "last_send_error": self.port.last_send_error}
+               "last_send_error": self.port.last_send_error, "error_frames": self.error_frames,
+               "bus_fault": self.bus_fault}
         for d in self.devices:
             out[d.name] = d.stats()
         return out

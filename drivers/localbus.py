@@ -134,7 +134,22 @@ class LocalBus(can.BusABC):
         self.rx_malformed = 0     # datagrams that were not frames: skipped
         self._closed = False
         self._refresh_peers()
+        self._await_later_peers()
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    def _await_later_peers(self) -> None:
+        """Peers with later names connect to us at their next listing (<= RELIST_S): wait for them,
+        briefly, so a frame sent right after opening reaches every node already on the bus."""
+        try:
+            later = sum(1 for n in os.listdir(self.dir) if n.endswith(".sock") and n > self.name)
+        except OSError:
+            return
+        deadline = time.monotonic() + 2 * RELIST_S
+        while later and time.monotonic() < deadline:
+            select.select([self._listener], [], [], 0.02)
+            self._accept()
+            if sum(1 for k in self._conns if k.startswith("in-")) >= later:
+                return
 
     # -- peers: one SEQPACKET connection per pair (the later name connects to the earlier) --------
     def _refresh_peers(self) -> None:

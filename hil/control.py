@@ -335,7 +335,7 @@ class ControlProcess:
                 "compute_us": {"median": _pct(t[:, 2], 50), "max": _pct(t[:, 2], 100)},
                 "latency_us": {"median": _pct(t[:, 3], 50), "max": _pct(t[:, 3], 100)},
                 "overruns_total": self.overruns, "frames_rejected_total": rejected,
-                "frames_lost_total": lost}
+                "frames_lost_total": lost, "error_frames_total": self.devices.error_frames}
 
     def timing_summary(self) -> dict:
         t = self.timing[: self.cycles]

@@ -99,6 +99,14 @@ class TappedBus:
     def shutdown(self) -> None:
         self._bus.shutdown()
 
+    @property
+    def state(self):
+        """The interface's bus state where it reports one (python-can BusState), else None."""
+        try:
+            return self._bus.state
+        except (NotImplementedError, AttributeError, can.CanError):
+            return None
+
 
 class CsvStream:
     """timeseries.csv and timing.csv written while the run goes, from their own thread.

@@ -218,6 +218,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         **totals, "frames_ignored": dev["frames_ignored"], "send_errors": dev["send_errors"],
         "saturated_cycles": proc.saturated, "bus_tx_dropped": getattr(bus, "tx_dropped", None),
         "recv_errors": dev["recv_errors"], "last_recv_error": dev["last_recv_error"],
+        "error_frames": dev["error_frames"], "bus_fault": dev["bus_fault"],
         "devices": {k: v for k, v in dev.items() if isinstance(v, dict)},
         "csv": csv_stats, "bus_log": recording, "telemetry": telemetry,
         "realtime": rt.report if rt else ["lockstep: no real-time set-up"],

@@ -241,3 +241,24 @@ def test_bus_log_replays_into_a_rig_without_one_stale_counter(start_process, bus
     s = rig2.summary()
     assert sum(s["frames_rejected"].values()) == 0 and s["frames_lost"] == 0, s
     assert s["frames_accepted"] == n_cmds and s["last_command_flags"] == 0, s
+
+
+def test_bus_off_mid_run_stops_safely_with_the_recording_complete(start_process, bus_args, tmp_path):
+    """A bus-off error frame (what a SocketCAN controller reports when it leaves the bus) arrives 1 s
+    into a lockstep run: the controller stops, names it, disables, and every cycle is recorded."""
+    if bus_args[0][1] == "socketcan":
+        pytest.skip("user space cannot inject a controller's error frame on vcan; the host bus carries it")
+    rig = start_process("rig", *bus_args[0], "--lockstep")
+    ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(tmp_path / "r"))
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 1.0, timeout=300)
+    node = open_bus(bus_args[1])                     # sends at once: the bus is whole when open returns
+    node.send(can.Message(arbitration_id=0x040, data=bytes(8), is_error_frame=True, is_extended_id=False))
+    node.shutdown()
+    ctl.p.wait(timeout=300)
+    rig.stop()
+    res, data = load_run(tmp_path / "r")
+    assert not res["complete"] and res["result"].startswith("CAN bus-off"), res["result"]
+    assert res["error_frames"] == 1 and res["bus_fault"].startswith("CAN bus-off")
+    frames = check_recording_complete(tmp_path / "r", res, data)
+    disable_commands_at_end(frames)
+    assert data["time"][-1] >= 1.0

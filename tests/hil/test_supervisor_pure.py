@@ -93,3 +93,14 @@ def test_sway_valid_and_limit():
     assert sup().check(reading(valid=False), 0.0, True) == "PSD camera reports its sway_angle not VALID"
     assert sup().check(reading(deg=19.9), 0.0, True) is None
     assert sup().check(reading(deg=-20.1), 0.0, True).startswith("sway_angle -20.10 deg beyond the limit")
+
+
+def test_a_late_sync_sample_is_judged_by_the_time_that_passed():
+    """On SYNC the next sample comes when the SYNC does: 2.5 mm in one frame is 2.5 m/s if it came
+    1 ms later (a spoof), but only 1 m/s if the controller's SYNC came 2.5 ms late."""
+    late = sup()
+    assert late.check(reading(x=0.5, seq=0, t=0.0), 0.0, True) is None
+    assert late.check(reading(x=0.5025, seq=1, t=0.0025), 0.0025, True) is None
+    fast = sup()
+    assert fast.check(reading(x=0.5, seq=0, t=0.0), 0.0, True) is None
+    assert fast.check(reading(x=0.5025, seq=1, t=0.001), 0.001, True).startswith("ENCODER jump of 2.5 mm in 1 frame(s) / 1.0 ms")
