@@ -47,13 +47,24 @@ class Sample:
     seq: int = -1              # sample number: advances by the sample periods between two samples
     period: float = 0.001      # the sensor's nominal sample period [s] (plausibility, silence)
     count: int = 0             # frames that carried it
+    sync_driven: bool = False  # sampled on SYNC: silent only if a SYNC goes unanswered
+    waiting_since: float | None = None   # SYNC-driven: when the first SYNC since the latest sample was sent
 
     def age(self, now: float) -> float:
+        """How old the latest sample is [s]."""
+        return now - self.t
+
+    def silence(self, now: float) -> float:
+        """How long the sensor has owed a sample [s]: since its latest one, or, on SYNC, since the first
+        SYNC it has not answered (a late controller cycle is not a silent sensor)."""
+        if self.sync_driven:
+            return 0.0 if self.waiting_since is None else now - self.waiting_since
         return now - self.t
 
     def put(self, value: float, valid: bool, now: float, seq: int) -> None:
         self.value, self.valid, self.t, self.seq = value, valid, now, seq
         self.count += 1
+        self.waiting_since = None
 
 
 @dataclass(slots=True)
@@ -291,8 +302,13 @@ class DeviceSet:
         token = self.drive.command(cmd, cycle)
         if self.sync_cob_id is not None:
             self.port.send(self.sync_cob_id, b"")
+            now = time.monotonic()
             for d in self.devices:
                 d.on_sync()
+            for smp in (self.reading.crank_angle, self.reading.sway_angle):
+                smp.sync_driven = True
+                if smp.waiting_since is None:
+                    smp.waiting_since = now
         return token
 
     def keepalive(self, now: float) -> None:

@@ -299,8 +299,8 @@ class LocalBus(can.BusABC):
             return
         self._closed = True
         if os.environ.get("HIL_LOCALBUS_DEBUG"):
-            print(f"localbus {self.name}: tx {self.tx_frames} dropped {self.tx_dropped} conns {len(self._conns)}",
-                  file=sys.stderr, flush=True)
+            print(f"localbus {self.name}: tx {self.tx_frames} dropped {self.tx_dropped} conns {sorted(self._conns)} "
+                  f"gone {sorted(self._peer_gone)}", file=sys.stderr, flush=True)
         super().shutdown()
         try:
             os.unlink(self.path)

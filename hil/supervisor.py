@@ -36,9 +36,10 @@ class Supervisor:
         q, th = r.crank_angle, r.sway_angle
         if not self.lockstep:
             for name, smp in (("encoder", q), ("PSD camera", th)):
-                age = smp.age(now)
+                age = smp.silence(now)
                 if age > self.sensor_timeout:
-                    return (f"{name} silent: no valid frame for {age * 1e3:.1f} ms "
+                    what = "no answer to SYNC" if smp.sync_driven else "no valid frame"
+                    return (f"{name} silent: {what} for {age * 1e3:.1f} ms "
                             f"(limit {s.sensor_timeout_periods:g} control periods = {self.sensor_timeout * 1e3:.1f} ms)")
         if r.drive_state is DriveState.FAULT:
             return f"rig reports FAULT ({r.fault or 'fault code not reported yet'})"

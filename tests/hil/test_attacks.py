@@ -34,6 +34,8 @@ class Spoofer(threading.Thread):
         self.sent: list[float] = []
         self.encoder: list[tuple[float, bool]] = []     # (time, DRIVE_ENABLED) of every ENCODER frame seen
         self.done = threading.Event()
+        self.armed = threading.Event()                  # attacks only once set
+        self.drive_cmds_seen = 0
 
     def run(self):
         try:
@@ -42,6 +44,9 @@ class Spoofer(threading.Thread):
                 if msg is not None and msg.arbitration_id == PROTO.encoder_id:
                     self.encoder.append((msg.timestamp, bool(msg.data[4] & EncoderStatus.DRIVE_ENABLED)))
                 if msg is None or msg.arbitration_id != PROTO.drive_cmd_id:
+                    continue
+                self.drive_cmds_seen += 1
+                if not self.armed.is_set():
                     continue
                 if msg.data[2] != ENABLE or (self.sent and msg.timestamp < self.sent[-1]):
                     continue
@@ -59,18 +64,19 @@ def test_a_spoofer_taking_the_next_counter_cannot_lock_out_the_stop(start_proces
     COUNTER_CONFLICT, and the drive is off within a few ms of the first spoofed frame."""
     realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
+    spoofer = Spoofer(bus_args[1])          # on the bus first, listening; it attacks from t = 1 s
+    spoofer.start()
     rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "s"), "--config", cfg)
     ctl.wait_line(lambda s: (progress_time(s) or 0) >= 1.0, timeout=60)
-    spoofer = Spoofer(bus_args[1])
-    spoofer.start()
+    spoofer.armed.set()
     ctl.p.wait(timeout=60)
     time.sleep(0.3)
     spoofer.done.set()
     spoofer.join(10)
     ctl.stop()
     rig.stop()
-    assert ctl.p.returncode == 3, ctl.output
+    assert ctl.p.returncode == 3, f"spoofer saw {spoofer.drive_cmds_seen} DRIVE_CMDs, sent {len(spoofer.sent)}\n" + ctl.output
     res, data = load_run(tmp_path / "s")
     assert ("second sender on DRIVE_CMD" in res["result"] or "COUNTER_CONFLICT" in res["result"]
             or "out of sequence" in res["result"]), res["result"]

@@ -104,3 +104,15 @@ def test_a_late_sync_sample_is_judged_by_the_time_that_passed():
     fast = sup()
     assert fast.check(reading(x=0.5, seq=0, t=0.0), 0.0, True) is None
     assert fast.check(reading(x=0.5025, seq=1, t=0.001), 0.001, True).startswith("ENCODER jump of 2.5 mm in 1 frame(s) / 1.0 ms")
+
+
+def test_on_sync_silence_counts_from_the_first_unanswered_sync():
+    r = reading(t=0.0)
+    for smp in (r.crank_angle, r.sway_angle):
+        smp.sync_driven = True
+    assert sup().check(r, 0.050, True) is None          # the controller was late: no SYNC owed an answer
+    r.crank_angle.waiting_since = 0.044                  # a SYNC went out at 44 ms, unanswered
+    assert sup().check(r, 0.0489, True) is None
+    assert sup().check(r, 0.0491, True).startswith("encoder silent: no answer to SYNC for 5.1 ms")
+    r.crank_angle.put(r.crank_angle.value, True, 0.049, 1)   # the answer clears it
+    assert r.crank_angle.waiting_since is None
