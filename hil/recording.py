@@ -113,7 +113,7 @@ class CsvStream:
 
     Every `period` s the rows completed since the last write are appended and flushed (a kill -9
     loses at most that much). Timing rows trail by `timing_lag` cycles, because a cycle's
-    DRIVE_CMD->ENCODER latency is filled in when the echo arrives. A failed write sets
+    command->answer latency is filled in when the answer arrives. A failed write sets
     `proc.recording_error`, which the safety supervisor turns into a safe stop.
     """
 

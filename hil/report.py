@@ -83,8 +83,8 @@ def timing_text(t: dict) -> str:
     if t.get("stop_cycle_wake_jitter_us") is not None:
         lines.append(f"  the cycle that found the stop woke {t['stop_cycle_wake_jitter_us']:.1f} us late")
     lines.append(f"  cycle compute [us]:  {q(t['compute_us'], ('median', 'p99', 'max'))}")
-    lines.append(f"  DRIVE_CMD->ENCODER latency [us]: {q(t['latency_us'], ('median', 'p99', 'max'))}"
-                 f"   ({t['latency_us']['measured']} echoes)")
+    lines.append(f"  command->answer latency [us]: {q(t['latency_us'], ('median', 'p99', 'max'))}"
+                 f"   ({t['latency_us']['measured']} answers)")
     return "\n".join(lines)
 
 

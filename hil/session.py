@@ -2,7 +2,7 @@
 signals, the progress display, and the run folder written at the end (complete up to any stop).
 
 Run folder: bus.log (candump, every frame sent and received), timeseries.csv (COLUMNS),
-timing.csv (per-cycle wake-up jitter, compute time, DRIVE_CMD->ENCODER latency), config.toml,
+timing.csv (per-cycle wake-up jitter, compute time, command->answer latency), config.toml,
 result.json (result, timing figures, frame statistics, events, Table II metrics).
 
 The CSVs are streamed while the run goes (hil/recording.py CsvStream: a kill -9 loses at most the
