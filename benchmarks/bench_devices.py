@@ -49,7 +49,7 @@ def lab_frames(exp, n):
 
     class Rig:                      # just enough of a rig for the PSD node to encode with
         def __init__(self):
-            self.exp, self.sent = exp, []
+            self.exp, self.sent = exp.rig_process(), []
 
         def send(self, cid, data, ext=False):
             self.sent.append(can.Message(arbitration_id=cid, data=data, is_extended_id=ext))

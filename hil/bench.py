@@ -59,7 +59,7 @@ def step_cost(exp: ExperimentConfig) -> dict:
 
 def baseline_loop(rate_hz: float, seconds: float, rt: RealtimeConfig) -> dict:
     """The same wait as the controller (sleep then spin, absolute deadlines), doing nothing else."""
-    from hil.realtime import apply_realtime, restore_realtime, wait_until
+    from runtime.realtime import apply_realtime, restore_realtime, wait_until
     setup = apply_realtime(rt)
     period, spin = 1.0 / rate_hz, rt.spin_us * 1e-6
     n = int(seconds * rate_hz)

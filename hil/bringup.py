@@ -19,7 +19,7 @@ import can
 
 from controller.linkage import Linkage
 from drivers.device import DISABLE, DeviceError, DeviceSet, DriveState
-from hil.realtime import wait_until
+from runtime.realtime import wait_until
 from hil.supervisor import Supervisor
 
 

@@ -28,9 +28,9 @@ from controller.linkage import Linkage
 from controller.trajectory import Trajectory
 from drivers.device import DISABLE, DeviceError, DeviceSet, DriveCommand, DriveState
 from hil.config import ExperimentConfig
-from hil.realtime import wait_until
-from hil.simulate import COLUMNS
+from runtime.realtime import wait_until
 from hil.supervisor import Supervisor
+from runtime.row import COLUMNS, row_of
 
 # Per-cycle timing columns (timing.csv); NaN where not measured.
 TIMING_COLUMNS = ("cycle", "wake_jitter_us", "compute_us", "latency_us")
@@ -58,7 +58,7 @@ def _pct(a: np.ndarray, q: float) -> float | None:
 class ControlProcess:
     """The controller on the bus. `devices` is the rig as the loop sees it (drivers/device.py);
     `observer` (optional) gets on_cycle(k, row, saturated) and on_event(kind, text); it must only
-    queue work (hil/offcycle.py), never do it."""
+    queue work (runtime/offcycle.py), never do it."""
 
     def __init__(self, exp: ExperimentConfig, run: ControlRunConfig, devices: DeviceSet, observer=None):
         self.exp, self.run_cfg, self.devices = exp, run, devices
@@ -139,8 +139,7 @@ class ControlProcess:
         ref = self.traj.sample(k * dt)
         out = self.ctrl.step(m, ref, dt)
         self._command(DriveCommand(out.current_cmd, enable=True), k)
-        row = (k * dt, out.trolley_position, ref.position, out.position_error, out.trolley_velocity,
-               out.sway_angle, ref.sway, out.sliding, out.disturbance_estimate, out.accel_ref, out.current_cmd)
+        row = row_of(k * dt, out, ref)
         self.rows[k] = row
         self.saturated += out.saturated
         self.k = k

@@ -5,7 +5,7 @@ Run folder: bus.log (candump, every frame sent and received), timeseries.csv (CO
 timing.csv (per-cycle wake-up jitter, compute time, command->answer latency), config.toml,
 result.json (result, timing figures, frame statistics, events, Table II metrics).
 
-The CSVs are streamed while the run goes (hil/recording.py CsvStream: a kill -9 loses at most the
+The CSVs are streamed while the run goes (runtime/recording.py CsvStream: a kill -9 loses at most the
 last quarter second); a folder that cannot be written, or a disk without room for the run, is
 refused before the drive is touched, and a write that fails mid-run stops the run safely.
 """
@@ -26,11 +26,12 @@ from controller.errors import ConfigError
 from drivers.device import open_devices
 from hil.config import ExperimentConfig, to_dict, to_toml
 from hil.control import ControlProcess, ControlRunConfig
-from hil.realtime import apply_realtime, background_thread, restore_realtime
+from runtime.realtime import apply_realtime, background_thread, restore_realtime
 from hil.control import TIMING_COLUMNS
-from hil.recording import BusLog, CsvStream, TappedBus
-from hil.simulate import COLUMNS, metrics_of
-from hil.telemetry import Telemetry
+from runtime.recording import BusLog, CsvStream, TappedBus
+from hil.simulate import metrics_of
+from runtime.row import COL, COLUMNS
+from runtime.telemetry import Telemetry
 
 EXIT_OK, EXIT_INTERNAL, EXIT_CONFIG, EXIT_STOPPED = 0, 1, 2, 3
 BYTES_PER_CYCLE = 1200    # timeseries + timing rows and ~4 candump lines, with a margin
@@ -97,8 +98,9 @@ class Progress(threading.Thread):
         r = p.rows[k]
         jit = p.window_max_jitter_us
         p.window_max_jitter_us = 0.0
-        return (f"progress t={r[0]:6.2f} s  x={r[1]:.4f} m  sway={math.degrees(r[5]):+6.3f} deg  "
-                f"i={r[10]:+7.3f} A  jitter(max)={jit:6.1f} us  overruns={p.overruns}")
+        return (f"progress t={r[COL['time']]:6.2f} s  x={r[COL['trolley_position']]:.4f} m  "
+                f"sway={math.degrees(r[COL['sway_angle']]):+6.3f} deg  i={r[COL['current_cmd']]:+7.3f} A  "
+                f"jitter(max)={jit:6.1f} us  overruns={p.overruns}")
 
     def run(self) -> None:
         background_thread()

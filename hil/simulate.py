@@ -18,12 +18,10 @@ from controller.trajectory import Trajectory
 from drivers.device import measurement_model
 from hil.config import ExperimentConfig
 from hil.metrics import Metrics, compute_metrics
+from runtime.row import COLUMNS, row_of
 from virtual_rig.plant import CranePlant
 from virtual_rig.sensors import PsdCamera
 
-# Recorded columns: one name per concept, shared with the CSV, the bus recording and telemetry.
-COLUMNS = ("time", "trolley_position", "trolley_position_cmd", "position_error", "trolley_velocity",
-           "sway_angle", "sway_angle_cmd", "sliding", "disturbance_estimate", "accel_ref", "current_cmd")
 
 
 @dataclass
@@ -49,9 +47,7 @@ def run_offline(cfg: ExperimentConfig, case: int) -> RunResult:
         m = Measurement(crank(st.q), sway(camera.latest.angle_urad * 1e-6))
         ref = traj.sample(t)
         out = ctrl.step(m, ref, dt)
-        rows[k] = (t, out.trolley_position, ref.position, out.position_error, out.trolley_velocity,
-                   out.sway_angle, ref.sway, out.sliding, out.disturbance_estimate, out.accel_ref,
-                   out.current_cmd)
+        rows[k] = row_of(t, out, ref)
         if k < n:
             plant.step(applied(out.current_cmd), dt)
     data = {c: rows[:, j] for j, c in enumerate(COLUMNS)}

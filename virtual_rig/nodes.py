@@ -292,7 +292,7 @@ class DbcPsdNode(RigNode):
     def __init__(self, rig):
         self.rig = rig
         cfg = rig.exp.device.dbc
-        self.map = load_map(cfg, rig.exp.safety.sway_limit_deg)
+        self.map = load_map(cfg, rig.exp.sway_limit_deg)
         self.counter = 0
         self.frames = 0
         self._next_diag = 0.0

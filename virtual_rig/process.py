@@ -24,8 +24,8 @@ import can
 from controller.errors import require
 from drivers.bus import ReceiveErrors
 from drivers.protocol_v1.codec import FaultCode, RigState
-from hil.config import ExperimentConfig
-from hil.realtime import apply_realtime, restore_realtime, wait_until
+from runtime.realtime import apply_realtime, restore_realtime, wait_until
+from virtual_rig.config import RigProcessConfig
 from virtual_rig.drive import DriveModel
 from virtual_rig.plant import CranePlant
 from virtual_rig.nodes import make_nodes
@@ -56,7 +56,7 @@ class RigRunConfig:
 
 
 class RigProcess:
-    def __init__(self, exp: ExperimentConfig, run: RigRunConfig, bus: can.BusABC):
+    def __init__(self, exp: RigProcessConfig, run: RigRunConfig, bus: can.BusABC):
         self.exp, self.run_cfg, self.bus = exp, run, bus
         self.plant = CranePlant(exp.rig, exp.disturbances)
         self.camera = PsdCamera(exp.psd)
@@ -79,7 +79,7 @@ class RigProcess:
         self.last_flags: int | None = None    # DriveFlags of the last command applied
         self.state_at_exit: str | None = None
         self.realtime_report: list[str] = []
-        self.telemetry = None               # hil.telemetry.Telemetry, set by serve()
+        self.telemetry = None               # runtime.telemetry.Telemetry, set by serve()
         self.nodes = make_nodes(self)       # what [device] names: the rig emulates it
         self._route = {i: n for n in self.nodes for i in n.rx_ids}
         self._drive_state_seen = (self.drive.state, self.drive.fault_code)   # events on changes only
@@ -335,18 +335,19 @@ class RigProcess:
         return out
 
 
-def serve(exp: ExperimentConfig, run: RigRunConfig, bus: can.BusABC, out=print) -> dict:
+def serve(exp: RigProcessConfig, run: RigRunConfig, bus: can.BusABC, out=print) -> dict:
     """Run until SIGINT/SIGTERM (or `duration`), then close the bus and print the summary as one JSON line."""
     rig = RigProcess(exp, run, bus)
     if exp.telemetry.enabled:
-        from hil.config import to_dict
-        from hil.telemetry import Telemetry
+        from dataclasses import asdict
+
+        from runtime.telemetry import Telemetry
 
         def status() -> dict:
             return {"state": RigState(rig.drive.state).name, "fault_code": FaultCode(rig.drive.fault_code).name,
                     "mode": "lockstep" if run.lockstep else "realtime", "plant_steps": rig.steps,
                     "t": rig.plant.state.t,
-                    **({"config": to_dict(exp)} if exp.telemetry.status_includes_config else {})}
+                    **({"config": asdict(exp)} if exp.telemetry.status_includes_config else {})}
         rig.telemetry = Telemetry(exp.telemetry, "rig", exp.telemetry.rig_listen, status,
                                   exp.telemetry.key("rig", "status"))
 

@@ -30,5 +30,5 @@ def run(args) -> int:
     bus = open_bus(bus_config_from_args(args))
     print(f"rig: {'lockstep' if args.lockstep else 'real-time'} on {describe(bus_kw)}, scenario '{exp.scenario}'",
           flush=True)
-    serve(exp, run_cfg, bus, out=lambda s: print(s, flush=True))
+    serve(exp.rig_process(), run_cfg, bus, out=lambda s: print(s, flush=True))
     return 0

@@ -7,8 +7,8 @@ import threading
 import time
 
 from controller.errors import ConfigError
-from hil.config import TelemetryConfig
-from hil.telemetry import zenoh_config
+from runtime.config import TelemetryConfig
+from runtime.telemetry import zenoh_config
 from hil.watch import WatchState, raw_line
 
 DEFAULT_CONNECT = f"{TelemetryConfig.listen},{TelemetryConfig.rig_listen}"

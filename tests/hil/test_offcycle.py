@@ -2,8 +2,8 @@
 import threading
 import time
 
-from hil.offcycle import BoundedWorker
-from hil.realtime import wait_until
+from runtime.offcycle import BoundedWorker
+from runtime.realtime import wait_until
 
 
 def test_full_queue_drops_and_counts_and_close_handles_everything_queued():

@@ -9,10 +9,10 @@ import pytest
 
 from controller.errors import ConfigError
 from hil.control import TIMING_COLUMNS
-from hil.recording import BusLog, CsvStream, TappedBus
+from runtime.recording import BusLog, CsvStream, TappedBus
 from hil.report import read_csv
 from hil.session import make_run_dir
-from hil.simulate import COLUMNS
+from runtime.row import COLUMNS
 
 
 class FakeProc:

@@ -60,7 +60,7 @@ class BoundedWorker:
             self.last_error = f"{type(exc).__name__}: {exc}"
 
     def _run(self) -> None:
-        from hil.realtime import background_thread
+        from runtime.realtime import background_thread
         background_thread()
         while not self._closing.is_set():
             items = self._take_all()

@@ -2,7 +2,7 @@
 
 The control loop only offers items to a `BoundedWorker` (a deque append); the worker thread
 batches them and hands them to a publisher process that owns the Zenoh session
-(hil/telemetry_publisher.py), so Zenoh never runs inside the control process. If Zenoh cannot
+(runtime/telemetry_publisher.py), so Zenoh never runs inside the control process. If Zenoh cannot
 start, or a subscriber is slow or absent, telemetry is dropped and counted, and the loop goes on.
 Messages are JSON (UTF-8) so that a plain zenoh
 subscriber in any language can read them.
@@ -20,14 +20,13 @@ import time
 from pathlib import Path
 
 from controller.errors import ConfigError
-from hil.config import TelemetryConfig, endpoints
-from hil.offcycle import BoundedWorker
+from runtime.config import TelemetryConfig, endpoints
+from runtime.offcycle import BoundedWorker
+from runtime.row import COLUMNS
 
 SCHEMA_VERSION = 1
 # One row of hil/<rig>/telemetry: the cycle number, then the recorded columns, then the flags.
-TELEMETRY_COLUMNS = ("cycle", "time", "trolley_position", "trolley_position_cmd", "position_error",
-                     "trolley_velocity", "sway_angle", "sway_angle_cmd", "sliding", "disturbance_estimate",
-                     "accel_ref", "current_cmd", "saturated")
+TELEMETRY_COLUMNS = ("cycle", *COLUMNS, "saturated")
 MAX_ROWS_PER_MESSAGE = 200
 
 
@@ -64,7 +63,7 @@ STATUS_PERIOD_S = 0.2
 
 class Telemetry:
     """Telemetry of one process ("control" or "rig"): a bounded queue and a worker thread here, the
-    Zenoh session in a child process (hil/telemetry_publisher.py). `status()` feeds the queryable."""
+    Zenoh session in a child process (runtime/telemetry_publisher.py). `status()` feeds the queryable."""
 
     def __init__(self, cfg: TelemetryConfig, process: str, listen: str, status, status_key: str, warn=None,
                  start_timeout_s: float = 20.0):
@@ -85,7 +84,7 @@ class Telemetry:
     def _start(self, cfg, process, listen, status_key, timeout):
         if cfg.config_file and not Path(cfg.config_file).is_file():
             raise ConfigError(f"telemetry.config_file {cfg.config_file!r}: no such file")
-        child = subprocess.Popen([sys.executable, "-m", "hil.telemetry_publisher"], stdin=subprocess.PIPE,
+        child = subprocess.Popen([sys.executable, "-m", "runtime.telemetry_publisher"], stdin=subprocess.PIPE,
                                  stdout=subprocess.PIPE)
         header = {"cfg": dataclasses.asdict(cfg), "process": process, "listen": listen, "status_key": status_key}
         answer = b""

@@ -12,7 +12,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-from hil.config import RealtimeConfig
+from runtime.config import RealtimeConfig
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 

@@ -1,8 +1,8 @@
-"""The Zenoh side of telemetry, in a process of its own (`python -m hil.telemetry_publisher`).
+"""The Zenoh side of telemetry, in a process of its own (`python -m runtime.telemetry_publisher`).
 
 Why a process: the Zenoh binding may hold the interpreter lock inside a call (and runs its own
 threads); in the control process that could stall the cycle. Here it cannot. The parent
-(hil/telemetry.py) writes one header line (JSON: config, process name, listen endpoints, status
+(runtime/telemetry.py) writes one header line (JSON: config, process name, listen endpoints, status
 key), then frames `kind (1 byte) + length (uint32 LE) + body`: `R` = telemetry rows as packed
 float64 (TELEMETRY_COLUMNS wide), turned into JSON batches here; `J` = `<name>\\t<json>`, where
 `status` replaces the status queryable's answer and the others are published under
@@ -17,8 +17,8 @@ import struct
 import sys
 from array import array
 
-from hil.config import TelemetryConfig
-from hil.telemetry import (MAX_ROWS_PER_MESSAGE, PUBLISHED, ROW_WIDTH, SCHEMA_VERSION, TELEMETRY_COLUMNS,
+from runtime.config import TelemetryConfig
+from runtime.telemetry import (MAX_ROWS_PER_MESSAGE, PUBLISHED, ROW_WIDTH, SCHEMA_VERSION, TELEMETRY_COLUMNS,
                            zenoh_config)
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import can
 
-from hil.offcycle import BoundedWorker
+from runtime.offcycle import BoundedWorker
 
 
 class BusLog:
@@ -150,7 +150,7 @@ class CsvStream:
             self._written[j] = end
 
     def _run(self) -> None:
-        from hil.realtime import background_thread
+        from runtime.realtime import background_thread
         background_thread()
         while not self._done.wait(self.period):
             try:

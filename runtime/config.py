@@ -1,0 +1,70 @@
+"""Typed configuration of the process infrastructure (runtime/): the OS real-time set-up and
+telemetry over Zenoh. Part of the experiment's TOML ([realtime], [telemetry]); validated once."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from controller.errors import require
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """OS real-time set-up of the controller process; each step is skipped with a warning where not permitted."""
+    sched_priority: int = 80     # SCHED_FIFO priority 1..99; 0 keeps the normal scheduler
+    cpu: int = -1                # pin the process to this CPU; -1 leaves the affinity alone
+    lock_memory: bool = True     # mlockall(MCL_CURRENT | MCL_FUTURE)
+    freeze_gc: bool = True       # gc.freeze() + gc.disable() for the run
+    spin_us: float = 100.0       # busy-wait the last part of each period [us] (both processes spin: keep it short)
+    gil_switch_us: float = 100.0  # sys.setswitchinterval for the run; 0 keeps CPython's 5 ms
+
+    def __post_init__(self) -> None:
+        require(0 <= self.sched_priority <= 99, "realtime.sched_priority", self.sched_priority, "must be in [0, 99]")
+        require(self.cpu >= -1, "realtime.cpu", self.cpu, "must be a CPU number or -1")
+        require(0 <= self.spin_us <= 5000, "realtime.spin_us", self.spin_us, "must be in [0, 5000] us")
+        require(0 <= self.gil_switch_us <= 5000, "realtime.gil_switch_us", self.gil_switch_us, "must be in [0, 5000] us")
+
+
+_ENDPOINT_SCHEMES = ("tcp/", "udp/", "tls/", "quic/", "ws/", "unixsock-stream/")
+
+
+def endpoints(text: str) -> list[str]:
+    """Zenoh endpoints from a comma-separated setting ("" -> none)."""
+    return [e.strip() for e in text.split(",") if e.strip()]
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    """Live telemetry over Eclipse Zenoh (docs/telemetry.md). Safe default: peer mode, no multicast
+    scouting, listening on loopback only. `config_file` (Zenoh's own JSON5) replaces mode/listen/connect."""
+    enabled: bool = True
+    key_prefix: str = "hil"
+    rig_name: str = "crane1"                     # keys are <key_prefix>/<rig_name>/...
+    mode: str = "peer"
+    listen: str = "tcp/127.0.0.1:7447"           # the controller process (comma-separated endpoints)
+    rig_listen: str = "tcp/127.0.0.1:7448"       # the rig process
+    connect: str = ""
+    config_file: str = ""
+    batch_ms: float = 10.0                       # control-loop rows are published in batches this long
+    timing_period_s: float = 1.0
+    rig_state_period_s: float = 0.1
+    queue_size: int = 100_000
+    status_includes_config: bool = True          # false: the status queryables do not hand out the configuration
+
+    def __post_init__(self) -> None:
+        require(self.mode in ("peer", "client", "router"), "telemetry.mode", self.mode, "must be peer, client or router")
+        for name in ("key_prefix", "rig_name"):
+            v = getattr(self, name)
+            parts = v.split("/") if name == "key_prefix" else [v.replace("/", "*")]   # rig_name: one chunk
+            require(all(p and not any(c in p for c in "*$?# ") for p in parts), f"telemetry.{name}", v,
+                    "must be plain key-expression chunks (no empty chunk, no * $ ? # or spaces)")
+        for name in ("listen", "rig_listen", "connect"):
+            for e in endpoints(getattr(self, name)):
+                require(e.startswith(_ENDPOINT_SCHEMES), f"telemetry.{name}", e,
+                        f"is not a Zenoh endpoint (expected one of {', '.join(_ENDPOINT_SCHEMES)}...)")
+        require(1.0 <= self.batch_ms <= 1000.0, "telemetry.batch_ms", self.batch_ms, "must be in [1, 1000] ms")
+        require(self.timing_period_s > 0 and self.rig_state_period_s > 0, "telemetry periods",
+                (self.timing_period_s, self.rig_state_period_s), "must be > 0 s")
+        require(self.queue_size >= 100, "telemetry.queue_size", self.queue_size, "must be >= 100")
+
+    def key(self, *parts: str) -> str:
+        return "/".join((self.key_prefix, self.rig_name, *parts))
