@@ -19,24 +19,16 @@ class State(enum.Enum):
     FAULT = "fault"
 
 
+# CiA 402's statusword table: (mask, value) of bits 0-3, 5, 6 for each state
+_DECODE = ((0x4F, 0x00, State.NOT_READY), (0x4F, 0x40, State.SWITCH_ON_DISABLED), (0x6F, 0x21, State.READY),
+           (0x6F, 0x23, State.SWITCHED_ON), (0x6F, 0x27, State.OPERATION_ENABLED), (0x6F, 0x07, State.QUICK_STOP_ACTIVE),
+           (0x4F, 0x0F, State.FAULT_REACTION), (0x4F, 0x08, State.FAULT))
+
+
 def decode_statusword(sw: int) -> State:
-    """CiA 402 table of statusword bits 0-3, 5, 6."""
-    if sw & 0x4F == 0x00:
-        return State.NOT_READY
-    if sw & 0x4F == 0x40:
-        return State.SWITCH_ON_DISABLED
-    if sw & 0x6F == 0x21:
-        return State.READY
-    if sw & 0x6F == 0x23:
-        return State.SWITCHED_ON
-    if sw & 0x6F == 0x27:
-        return State.OPERATION_ENABLED
-    if sw & 0x6F == 0x07:
-        return State.QUICK_STOP_ACTIVE
-    if sw & 0x4F == 0x0F:
-        return State.FAULT_REACTION
-    if sw & 0x4F == 0x08:
-        return State.FAULT
+    for mask, value, state in _DECODE:
+        if sw & mask == value:
+            return state
     return State.NOT_READY
 
 
