@@ -16,6 +16,7 @@ import enum
 import importlib
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import can
@@ -47,8 +48,9 @@ class Sample:
     seq: int = -1              # sample number: advances by the sample periods between two samples
     period: float = 0.001      # the sensor's nominal sample period [s] (plausibility, silence)
     count: int = 0             # frames that carried it
+    t_sample: float = -math.inf  # when it was sampled [s]: the SYNC it answers, else its arrival
     sync_driven: bool = False  # sampled on SYNC: silent only if a SYNC goes unanswered
-    waiting_since: float | None = None   # SYNC-driven: when the first SYNC since the latest sample was sent
+    pending: deque = field(default_factory=lambda: deque(maxlen=64))   # send times of unanswered SYNCs
 
     def age(self, now: float) -> float:
         """How old the latest sample is [s]."""
@@ -58,13 +60,20 @@ class Sample:
         """How long the sensor has owed a sample [s]: since its latest one, or, on SYNC, since the first
         SYNC it has not answered (a late controller cycle is not a silent sensor)."""
         if self.sync_driven:
-            return 0.0 if self.waiting_since is None else now - self.waiting_since
+            return now - self.pending[0] if self.pending else 0.0
         return now - self.t
 
     def put(self, value: float, valid: bool, now: float, seq: int) -> None:
-        self.value, self.valid, self.t, self.seq = value, valid, now, seq
+        # an answer on SYNC was sampled when that SYNC went out (answers come in the order of the
+        # SYNCs; a counter step of n means n - 1 answers were lost): arrival time is a poor proxy
+        # when the reader itself was late
+        t_sample = now
+        for _ in range(max(1, seq - self.seq) if self.count else 1):
+            if not self.pending:
+                break
+            t_sample = self.pending.popleft()
+        self.value, self.valid, self.t, self.seq, self.t_sample = value, valid, now, seq, t_sample
         self.count += 1
-        self.waiting_since = None
 
 
 @dataclass(slots=True)
@@ -307,8 +316,7 @@ class DeviceSet:
                 d.on_sync()
             for smp in (self.reading.crank_angle, self.reading.sway_angle):
                 smp.sync_driven = True
-                if smp.waiting_since is None:
-                    smp.waiting_since = now
+                smp.pending.append(now)
         return token
 
     def keepalive(self, now: float) -> None:

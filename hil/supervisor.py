@@ -26,8 +26,8 @@ class Supervisor:
         self.reset()
 
     def reset(self) -> None:
-        self._x_prev: tuple[int, float, float] | None = None   # (seq, trolley_position [m], arrival [s]) last checked
-        self._th_prev: tuple[int, float, float] | None = None  # (seq, sway_angle [rad], arrival [s])
+        self._x_prev: tuple[int, float, float] | None = None   # (seq, trolley_position [m], t_sample [s]) last checked
+        self._th_prev: tuple[int, float, float] | None = None  # (seq, sway_angle [rad], t_sample [s])
         self._implausible: str | None = None              # latched: one bad sample stops the run
 
     def check(self, r: Reading, now: float, running: bool) -> str | None:
@@ -62,31 +62,32 @@ class Supervisor:
     def _plausible(self, q, x: float, th) -> str | None:
         """A sample the plant cannot produce since the previous one is spoofed or corrupt (latched).
         The time allowed between two samples is the longer of their sample periods (from the sample
-        numbers) and their arrival times apart: SYNC-driven samples come as late as the SYNC did."""
+        numbers) and their sampling times apart (on SYNC: the SYNCs they answer; else their arrivals),
+        so a late SYNC, or a reader that was late itself, is not taken for a spoof."""
         if self._implausible:
             return self._implausible
         s, prev = self.s, self._x_prev
         if prev is None or q.seq != prev[0]:
             if prev is not None:
                 frames = max(q.seq - prev[0], 1)
-                span = max(frames * q.period, q.t - prev[2])
+                span = max(frames * q.period, q.t_sample - prev[2])
                 dx = abs(x - prev[1])
                 if dx > s.max_trolley_speed * span + self._slack:
                     self._implausible = (
                         f"ENCODER jump of {dx * 1e3:.1f} mm in {frames} frame(s) / {span * 1e3:.1f} ms "
                         f"({dx / span:.2f} m/s, beyond safety.max_trolley_speed = {s.max_trolley_speed:g} m/s): "
                         "a spoofed or corrupted sample, or a trolley out of control")
-            self._x_prev = (q.seq, x, q.t)
+            self._x_prev = (q.seq, x, q.t_sample)
         prev = self._th_prev
         if prev is None or th.seq != prev[0]:
             if prev is not None and math.isfinite(th.value) and math.isfinite(prev[1]):
                 frames = max(th.seq - prev[0], 1)
-                span = max(frames * th.period, th.t - prev[2])
+                span = max(frames * th.period, th.t_sample - prev[2])
                 step = abs(th.value - prev[1])
                 if step > self.max_sway_rate * span + 1e-5:
                     self._implausible = self._implausible or (
                         f"PSD_ANGLE jump of {math.degrees(step):.3f} deg in {frames} frame(s) / {span * 1e3:.1f} ms "
                         f"(beyond safety.max_sway_rate_deg_s = {s.max_sway_rate_deg_s:g}): a spoofed or corrupted "
                         "sample, or a load out of control")
-            self._th_prev = (th.seq, th.value, th.t)
+            self._th_prev = (th.seq, th.value, th.t_sample)
         return self._implausible

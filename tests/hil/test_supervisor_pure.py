@@ -21,8 +21,8 @@ def q_at(x: float) -> float:
 
 
 def reading(x=0.5, deg=0.0, t=0.0, seq=0, valid=True, state=DriveState.ENABLED, **kw) -> Reading:
-    r = Reading(crank_angle=Sample(q_at(x), True, t, seq, 0.001, 1),
-                sway_angle=Sample(math.radians(deg), valid, t, seq, 0.001, 1), drive_state=state)
+    r = Reading(crank_angle=Sample(q_at(x), True, t, seq, 0.001, 1, t_sample=t),
+                sway_angle=Sample(math.radians(deg), valid, t, seq, 0.001, 1, t_sample=t), drive_state=state)
     for k, v in kw.items():
         setattr(r, k, v)
     return r
@@ -111,8 +111,20 @@ def test_on_sync_silence_counts_from_the_first_unanswered_sync():
     for smp in (r.crank_angle, r.sway_angle):
         smp.sync_driven = True
     assert sup().check(r, 0.050, True) is None          # the controller was late: no SYNC owed an answer
-    r.crank_angle.waiting_since = 0.044                  # a SYNC went out at 44 ms, unanswered
+    r.crank_angle.pending.extend([0.044, 0.045])         # SYNCs went out at 44 and 45 ms, unanswered
     assert sup().check(r, 0.0489, True) is None
     assert sup().check(r, 0.0491, True).startswith("encoder silent: no answer to SYNC for 5.1 ms")
-    r.crank_angle.put(r.crank_angle.value, True, 0.049, 1)   # the answer clears it
-    assert r.crank_angle.waiting_since is None
+    r.crank_angle.put(r.crank_angle.value, True, 0.0495, 1)   # the answer to the first
+    assert r.crank_angle.t_sample == 0.044 and list(r.crank_angle.pending) == [0.045]
+
+
+def test_answers_on_sync_are_judged_by_the_syncs_they_answer_not_by_when_they_were_read():
+    """Seen on the bus: the controller stalled 5.5 ms, then read two answers 0.34 ms apart whose
+    SYNCs went out 5.6 ms apart; the trolley moved 2 mm between them at 0.36 m/s. Plausible."""
+    s = sup()
+    r = reading(x=0.5, seq=0, t=0.0)
+    r.crank_angle.t_sample = r.sway_angle.t_sample = 0.0
+    assert s.check(r, 0.0, True) is None
+    r2 = reading(x=0.502, seq=1, t=0.00034)
+    r2.crank_angle.t_sample = r2.sway_angle.t_sample = 0.0056
+    assert s.check(r2, 0.00034, True) is None
