@@ -14,7 +14,10 @@ LAN reaches it (hop limit 0 only limits what this host *sends*), and one junk da
   the send timeout (0 for the real-time processes: a stopped peer never blocks them), then that
   copy is dropped and counted in `tx_dropped`;
 - a socket never receives its own frames (SocketCAN's default), and a datagram that is not a
-  well-formed frame is counted in `rx_malformed` and skipped, never raised.
+  well-formed frame is counted in `rx_malformed` and skipped, never raised;
+- joining: a new instance connects at once to the instances with earlier names, and waits up to
+  2 * RELIST_S for those with later names (they list the folder every RELIST_S) to connect to it.
+  A frame sent before a peer has connected does not reach that peer (a node not yet on the wire).
 
 Use it as any python-can interface: ``can.Bus(interface="crane_local", channel="crane")``,
 ``python -m can.logger -i crane_local -c crane`` (registered as a ``can.interface`` entry point).

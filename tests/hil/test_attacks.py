@@ -254,11 +254,12 @@ def test_bus_off_mid_run_stops_safely_with_the_recording_complete(start_process,
     into a lockstep run: the controller stops, names it, disables, and every cycle is recorded."""
     if bus_args[0][1] == "socketcan":
         pytest.skip("user space cannot inject a controller's error frame on vcan; the host bus carries it")
+    node = open_bus(bus_args[1])                     # on the bus before the processes: they connect to it
     rig = start_process("rig", *bus_args[0], "--lockstep")
     ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(tmp_path / "r"))
     ctl.wait_line(lambda s: (progress_time(s) or 0) >= 1.0, timeout=300)
-    node = open_bus(bus_args[1])                     # sends at once: the bus is whole when open returns
     node.send(can.Message(arbitration_id=0x040, data=bytes(8), is_error_frame=True, is_extended_id=False))
+    ctl.p.wait(timeout=300)
     node.shutdown()
     ctl.p.wait(timeout=300)
     rig.stop()
