@@ -11,7 +11,7 @@ import json
 import os
 import statistics
 
-from hil.bench import ping_pong
+from hil.offline.bench import ping_pong
 
 BUSES = {
     "crane_local": {"interface": "crane_local", "channel": f"bench{os.getpid()}"},

@@ -14,7 +14,7 @@ import cantools
 
 from drivers.protocol_v1.codec import Codec
 from hil.config import load_config
-from hil.simulate import run_offline
+from hil.offline.simulate import run_offline
 from virtual_rig.plant import CranePlant, RigParams
 
 

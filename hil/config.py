@@ -26,7 +26,7 @@ from virtual_rig.sensors import EncoderConfig, PsdConfig
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """The controller process's safety supervisor (hil/control.py). Any of these stops the run safely."""
+    """The controller process's safety supervisor (hil/process/control.py). Any of these stops the run safely."""
     sensor_timeout_periods: float = 5.0   # encoder or PSD silent longer than this many control periods
     lockstep_timeout_s: float = 10.0      # lockstep: no ENCODER echo within this (a slow rig is not a fault)
     first_contact_timeout_s: float = 30.0  # no sensor frames at all after start-up

@@ -17,8 +17,8 @@ from pathlib import Path
 from controller.errors import HilError
 from drivers.bus import describe
 from hil.config import ExperimentConfig, to_toml
-from hil.metrics import Metrics
-from hil.report import read_csv, table_ii, timing_text, write_plots
+from hil.offline.metrics import Metrics
+from hil.offline.report import read_csv, table_ii, timing_text, write_plots
 
 
 def bus_argv(kw: dict) -> list[str]:

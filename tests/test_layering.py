@@ -20,7 +20,7 @@ def imports(path: Path) -> set[str]:
     return out
 
 
-@pytest.mark.parametrize("module", ["hil/control.py", "hil/supervisor.py"])
+@pytest.mark.parametrize("module", ["hil/process/control.py", "hil/process/supervisor.py"])
 def test_the_loop_and_the_supervisor_import_nothing_protocol_specific(module):
     bad = {m for m in imports(ROOT / module) if m.startswith(PROTOCOL_SPECIFIC)}
     assert not bad, f"{module} imports {bad}"

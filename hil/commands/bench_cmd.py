@@ -6,7 +6,7 @@ from pathlib import Path
 
 from controller.errors import ConfigError
 from drivers.bus import add_bus_options, bus_config_from_args, resolve
-from hil.bench import run_bench
+from hil.offline.bench import run_bench
 from hil.demo import bus_argv
 
 

@@ -7,8 +7,8 @@ from controller.errors import ConfigError
 
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
 from hil.commands.common import add_config_options, add_telemetry_options, config_from_args, parse_cases
-from hil.control import ControlRunConfig
-from hil.session import default_run_dir, make_run_dir, run_control
+from hil.process.control import ControlRunConfig
+from hil.process.session import default_run_dir, make_run_dir, run_control
 
 
 def add_subparser(sub) -> None:
@@ -63,7 +63,7 @@ def dry_run_cmd(args) -> int:
     import signal
 
     from drivers.device import open_devices
-    from hil.bringup import dry_run
+    from hil.process.bringup import dry_run
     over = {"control_rate_hz": args.rate} if args.rate is not None else {}
     exp = config_from_args(args, over)
     bus_cfg = bus_config_from_args(args)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 from controller.errors import ConfigError
 from hil.config import load_config
-from hil.report import frames_text, read_csv, table_ii, timing_text, write_plots
-from hil.simulate import metrics_of
+from hil.offline.report import frames_text, read_csv, table_ii, timing_text, write_plots
+from hil.offline.simulate import metrics_of
 
 
 def add_subparser(sub) -> None:

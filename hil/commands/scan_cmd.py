@@ -1,4 +1,4 @@
-"""`hil scan`: list what is on the bus without sending anything (hil/bringup.py)."""
+"""`hil scan`: list what is on the bus without sending anything (hil/process/bringup.py)."""
 from __future__ import annotations
 
 import json
@@ -22,7 +22,7 @@ def add_subparser(sub) -> None:
 
 
 def run(args) -> int:
-    from hil.bringup import scan
+    from hil.process.bringup import scan
     exp = config_from_args(args)
     dbcs = [Path(f) for f in args.dbc]
     if exp.device.dbc.file:

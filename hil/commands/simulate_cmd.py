@@ -5,8 +5,8 @@ import time
 from pathlib import Path
 
 from hil.commands.common import add_config_options, config_from_args, parse_cases
-from hil.report import table_ii, write_csv, write_plots
-from hil.simulate import run_offline
+from hil.offline.report import table_ii, write_csv, write_plots
+from hil.offline.simulate import run_offline
 
 
 def add_subparser(sub) -> None:

@@ -1,5 +1,5 @@
 """CiA 402: the profile (statusword, controlword, the state machine), and the backend's frame path
-and alarms without a bus. Across processes: tests/hil/test_lab_rig.py."""
+and alarms without a bus. Across processes: tests/hil/process/test_lab_rig.py."""
 import math
 import struct
 

@@ -6,7 +6,7 @@ import pytest
 
 from hil.watch import WatchState
 from tests.conftest import progress_time
-from tests.hil.test_telemetry import _ports
+from tests.runtime.test_telemetry import _ports
 
 COLS = ["cycle", "time", "trolley_position", "trolley_position_cmd", "position_error", "trolley_velocity",
         "sway_angle", "sway_angle_cmd", "sliding", "disturbance_estimate", "accel_ref", "current_cmd", "saturated"]

@@ -1,6 +1,6 @@
 """The safety supervisor through the protocol v1 backend, without processes: frames are fed to the
 real device backend through the codec, and each check must stop the run with a reason that names it.
-(tests/hil/test_supervisor_pure.py checks the supervisor on hand-made Readings.)"""
+(tests/hil/process/test_supervisor_pure.py checks the supervisor on hand-made Readings.)"""
 import math
 
 import can
@@ -10,7 +10,7 @@ from controller.linkage import Linkage
 from drivers.device import open_devices
 from drivers.protocol_v1.codec import Codec, EncoderStatus, PsdStatus, RigState
 from hil.config import load_config
-from hil.control import ControlProcess, ControlRunConfig, StopRun
+from hil.process.control import ControlProcess, ControlRunConfig, StopRun
 
 ENABLED = int(EncoderStatus.DRIVE_ENABLED)
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.cases import CASES
-from hil.metrics import PAPER_TABLE_II, Metrics
+from hil.offline.metrics import PAPER_TABLE_II, Metrics
 
 
 def table_ii(rows: dict[int, Metrics]) -> str:

@@ -25,11 +25,11 @@ import can
 from controller.errors import ConfigError
 from drivers.device import open_devices
 from hil.config import ExperimentConfig, to_dict, to_toml
-from hil.control import ControlProcess, ControlRunConfig
+from hil.process.control import ControlProcess, ControlRunConfig
 from runtime.realtime import apply_realtime, background_thread, restore_realtime
-from hil.control import TIMING_COLUMNS
+from hil.process.control import TIMING_COLUMNS
 from runtime.recording import BusLog, CsvStream, TappedBus
-from hil.simulate import metrics_of
+from hil.offline.simulate import metrics_of
 from runtime.row import COL, COLUMNS
 from runtime.telemetry import Telemetry
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from hil.config import load_config
-from hil.simulate import run_offline
+from hil.offline.simulate import run_offline
 from tests.drivers.test_dbc_sensor import LAB
-from tests.hil.test_control import TOLERANT, check_recording_complete, load_run, realtime_only, run_pair, write
+from tests.hil.process.test_control import TOLERANT, check_recording_complete, load_run, realtime_only, run_pair, write
 
 # the lab file, with a heartbeat limit a loaded machine (or the emulating VM) cannot trip by starving a process
 LAB_TEXT = LAB.read_text().replace('file = "lab_psd.dbc"', f'file = "{LAB.parent / "lab_psd.dbc"}"')
@@ -101,3 +101,15 @@ def test_realtime_case5_through_cia402_and_dbc(start_process, bus_args, tmp_path
     assert lat["measured"] > 0.9 * res["cycles"]
     print(f"FIGURE lab realtime case 5: sway p-p {m['sway_peak_to_peak']:.4f} deg, chattering "
           f"{m['current_total_variation']:.0f} A/s, SYNC->TPDO latency median {lat['median']} us")
+
+
+def test_lockstep_protocol_v1_sampled_on_sync_is_the_offline_run_bit_for_bit(start_process, bus_args, tmp_path):
+    cfg = write(tmp_path, "v1sync.toml", "[device.sync]\nenabled = true\n")
+    ctl, rig = run_pair(start_process, bus_args, tmp_path, "v1s", config=cfg)
+    res, data = load_run(tmp_path / "v1s")
+    assert ctl.p.returncode == 0 and res["complete"], ctl.output
+    off = run_offline(load_config(cfg), 5)
+    for col, v in off.data.items():
+        assert np.array_equal(data[col], v), col
+    s = rig.summary()
+    assert s["sync"] and s["syncs"] >= res["cycles"] and s["plant_steps"] == res["cycles"]

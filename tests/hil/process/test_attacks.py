@@ -15,9 +15,9 @@ import pytest
 
 from drivers.bus import open_bus
 from drivers.protocol_v1.codec import Codec, DriveFlags, EncoderStatus
-from hil.report import read_csv
+from hil.offline.report import read_csv
 from tests.conftest import progress_time
-from tests.hil.test_control import (PROTO, RIG_WATCHDOG, TOLERANT, check_recording_complete, disable_commands_at_end,
+from tests.hil.process.test_control import (PROTO, RIG_WATCHDOG, TOLERANT, check_recording_complete, disable_commands_at_end,
                                     load_run, realtime_only, run_pair, write)
 
 ENABLE = int(DriveFlags.ENABLE)

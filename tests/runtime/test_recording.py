@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from controller.errors import ConfigError
-from hil.control import TIMING_COLUMNS
+from hil.process.control import TIMING_COLUMNS
 from runtime.recording import BusLog, CsvStream, TappedBus
-from hil.report import read_csv
-from hil.session import make_run_dir
+from hil.offline.report import read_csv
+from hil.process.session import make_run_dir
 from runtime.row import COLUMNS
 
 

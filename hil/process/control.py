@@ -5,7 +5,7 @@ out; which CAN protocol carries them is the backend's business ([device] in the 
 
 States: DISABLED -> WAIT_SENSORS (first crank and sway samples) -> ENABLING (enable until the drive
 reports it) -> RUNNING (trajectory and arrival hold, n + 1 cycles) -> DISABLING -> DONE, or STOPPED
-by the safety supervisor (hil/supervisor.py) or a signal. The drive is left disabled on every exit path.
+by the safety supervisor (hil/process/supervisor.py) or a signal. The drive is left disabled on every exit path.
 
 One cycle (real time): wait for the absolute deadline (sleep, then spin) -> hand received frames to
 the backends -> Reading -> safety checks -> controller step -> drive command. In lockstep the wait
@@ -29,7 +29,7 @@ from controller.trajectory import Trajectory
 from drivers.device import DISABLE, DeviceError, DeviceSet, DriveCommand, DriveState
 from hil.config import ExperimentConfig
 from runtime.realtime import wait_until
-from hil.supervisor import Supervisor
+from hil.process.supervisor import Supervisor
 from runtime.row import COLUMNS, row_of
 
 # Per-cycle timing columns (timing.csv); NaN where not measured.

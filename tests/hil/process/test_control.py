@@ -10,8 +10,8 @@ import pytest
 
 from drivers.protocol_v1.codec import DriveFlags, ProtocolConfig
 from hil.config import load_config
-from hil.report import read_csv
-from hil.simulate import run_offline
+from hil.offline.report import read_csv
+from hil.offline.simulate import run_offline
 from tests.conftest import progress_time
 
 PROTO = ProtocolConfig()

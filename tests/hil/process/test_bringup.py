@@ -9,8 +9,8 @@ import pytest
 from drivers.bus import open_bus
 from drivers.cia402.profile import Cw, command_of
 from drivers.protocol_v1.codec import DriveFlags, ProtocolConfig
-from tests.hil.test_lab_rig import SLOW_OK
-from tests.hil.test_control import write
+from tests.hil.process.test_lab_rig import SLOW_OK
+from tests.hil.process.test_control import TOLERANT, write
 
 
 class Sniffer:
@@ -37,7 +37,7 @@ class Sniffer:
 
 @pytest.mark.parametrize("profile", ["protocol_v1", "lab"])
 def test_dry_run_shows_the_rig_and_never_enables_the_drive(start_process, bus_args, tmp_path, profile):
-    cfg = write(tmp_path, "c.toml", SLOW_OK if profile == "lab" else "")
+    cfg = write(tmp_path, "c.toml", (SLOW_OK if profile == "lab" else "") + "\n" + TOLERANT)
     sniff = Sniffer(bus_args[1])
     rig = start_process("rig", *bus_args[0], "--config", cfg, "--no-telemetry")
     ctl = start_process("control", *bus_args[0], "--config", cfg, "--dry-run", "--duration", "2")

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from hil.config import load_config
-from hil.simulate import run_offline
+from hil.offline.simulate import run_offline
 
 
 @pytest.fixture(scope="module")

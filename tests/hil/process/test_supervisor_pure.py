@@ -7,7 +7,7 @@ import pytest
 from controller.linkage import Linkage
 from drivers.device import DriveState, Reading, Sample
 from hil.config import SafetyConfig
-from hil.supervisor import Supervisor
+from hil.process.supervisor import Supervisor
 
 LK = Linkage(0.77, 0.8)
 

@@ -17,7 +17,7 @@ from controller.cases import make_controller
 from controller.trajectory import Trajectory
 from drivers.device import measurement_model
 from hil.config import ExperimentConfig
-from hil.metrics import Metrics, compute_metrics
+from hil.offline.metrics import Metrics, compute_metrics
 from runtime.row import COLUMNS, row_of
 from virtual_rig.plant import CranePlant
 from virtual_rig.sensors import PsdCamera

@@ -20,7 +20,7 @@ import can
 from controller.linkage import Linkage
 from drivers.device import DISABLE, DeviceError, DeviceSet, DriveState
 from runtime.realtime import wait_until
-from hil.supervisor import Supervisor
+from hil.process.supervisor import Supervisor
 
 
 def dry_run(exp, devices: DeviceSet, duration: float | None, out=print, stop=lambda: False,

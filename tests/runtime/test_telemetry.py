@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from hil.config import load_config
-from hil.report import read_csv
+from hil.offline.report import read_csv
 from tests.conftest import progress_time
 
 PROBE = Path(__file__).with_name("zenoh_probe.py")

@@ -92,7 +92,7 @@ def echo_server(bus_kw: dict, seconds: float) -> None:
 
 def ping_pong(bus_kw: dict, n: int = 5000) -> dict:
     import can
-    peer = subprocess.Popen([sys.executable, "-c", f"from hil.bench import echo_server; echo_server({bus_kw!r}, 120)"],
+    peer = subprocess.Popen([sys.executable, "-c", f"from hil.offline.bench import echo_server; echo_server({bus_kw!r}, 120)"],
                             stdout=subprocess.PIPE, text=True)
     try:
         assert peer.stdout.readline().strip() == "ready"

@@ -1,0 +1,1 @@
+"""Offline features: the simulator, Table II metrics, reports of recorded runs, benchmarks."""
