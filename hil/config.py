@@ -16,6 +16,7 @@ from controller.errors import ConfigError, require
 from controller.linkage import Linkage
 from drivers.device_config import DeviceConfig
 from drivers.protocol_v1.codec import ProtocolConfig
+from hil.offline.metrics import MetricsConfig
 from runtime.config import RealtimeConfig, TelemetryConfig
 from virtual_rig.config import RigProcessConfig
 from virtual_rig.drive import DriveConfig
@@ -70,6 +71,7 @@ class ExperimentConfig:
     protocol: ProtocolConfig = ProtocolConfig()    # CAN identifiers of protocol v1 (docs/protocol.md)
     drive: DriveConfig = DriveConfig()             # the virtual rig's servo drive (virtual_rig/drive.py)
     device: DeviceConfig = DeviceConfig()          # which device backends the controller talks to (drivers/device.py)
+    metrics: MetricsConfig = MetricsConfig()       # how Table II is measured (hil/offline/metrics.py)
 
     def __post_init__(self) -> None:
         require(100.0 <= self.control_rate_hz <= 10000.0, "control_rate_hz", self.control_rate_hz,

@@ -12,16 +12,23 @@ from hil.offline.metrics import PAPER_TABLE_II, Metrics
 
 
 def table_ii(rows: dict[int, Metrics]) -> str:
+    """Table II beside the paper's, with the chattering, settling and saturation figures; then any notes
+    on figures that could not be read as configured."""
     head = (f"{'case':<34} {'overshoot [m]':>20} {'steady-state [m]':>20} {'sway p-p [deg]':>20}"
-            f" {'chatter TV [A/s]':>16} {'settle [s]':>10}")
+            f" {'chatter TV [A/s]':>16} {'settle [s]':>10} {'at limit':>8}")
     lines = [head, f"{'':<34} {'sim':>9} {'paper':>10} {'sim':>9} {'paper':>10} {'sim':>9} {'paper':>10}", "-" * len(head)]
+    notes = []
     for case, m in rows.items():
-        po, ps, pp = PAPER_TABLE_II[case]
+        po, ps, pp = PAPER_TABLE_II.get(case, (math.nan,) * 3)
         settle = "never" if math.isnan(m.sway_settling_time) else f"{m.sway_settling_time:.2f}"
         lines.append(f"{case} {CASES[case]:<32} {m.max_overshoot:>9.4f} {po:>10.3f} {m.steady_state_error:>9.5f}"
                      f" {ps:>10.3f} {m.sway_peak_to_peak:>9.4f} {pp:>10.3f} {m.current_total_variation:>16.1f}"
-                     f" {settle:>10}")
-    return "\n".join(lines)
+                     f" {settle:>10} {m.saturation_share:>8.1%}")
+        notes += [f"  case {case}: {n}" for n in m.notes]
+    a, b = next(iter(rows.values())).arrival_window if rows else (math.nan, math.nan)
+    lines.append(f"sway p-p read in the arrival window [{a:g}, {b:g}] s; 'at limit': share of the cycles from t0 "
+                 "with the current command at controller.current_limit")
+    return "\n".join(lines + notes)
 
 
 def write_csv(path: Path, data: dict[str, np.ndarray]) -> None:

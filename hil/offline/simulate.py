@@ -57,4 +57,4 @@ def run_offline(cfg: ExperimentConfig, case: int) -> RunResult:
 def metrics_of(cfg: ExperimentConfig, data: dict[str, np.ndarray]) -> Metrics:
     tr = cfg.trajectory
     return compute_metrics(data["time"], data["position_error"], data["sway_angle"], data["current_cmd"],
-                           tr.t0, tr.t_travel, (10.0, min(15.0, tr.duration)))
+                           tr.t0, tr.t_travel, cfg.controller.current_limit, cfg.metrics)

@@ -26,7 +26,8 @@ from hil.process.supervisor import Supervisor
 def dry_run(exp, devices: DeviceSet, duration: float | None, out=print, stop=lambda: False,
             print_every_s: float = 0.2) -> int:
     """Returns 0 after `duration` s (None: until `stop()`), 2 if the devices do not come up, 3 if the
-    supervisor still objects at the end. The drive is never sent an enable."""
+    supervisor objected at any time once samples came in (the first objection and the number of
+    cycles it objected in are printed at the end). The drive is never sent an enable."""
     n = exp.controller.nominal
     lk = Linkage(n.l1, n.l2)
     sup = Supervisor(exp.safety, lk, exp.dt)
@@ -41,6 +42,7 @@ def dry_run(exp, devices: DeviceSet, duration: float | None, out=print, stop=lam
     period = exp.dt
     t0 = time.monotonic()
     k, next_print, verdict = 0, t0, "no samples yet"
+    objected, first = 0, None                        # cycles the supervisor objected in; the first (t, why)
     try:
         while not stop() and (duration is None or time.monotonic() - t0 < duration):
             now = wait_until(t0 + k * period, 0.0)
@@ -53,6 +55,9 @@ def dry_run(exp, devices: DeviceSet, duration: float | None, out=print, stop=lam
                 verdict = "waiting for samples"
             if r.drive_state is DriveState.ENABLED:
                 verdict = "THE DRIVE REPORTS ENABLED during a dry run: something else is commanding it"
+            if verdict not in ("ok", "waiting for samples"):
+                objected += 1
+                first = first or (now - t0, verdict)
             if now >= next_print:
                 out(dry_run_line(now - t0, r, lk, verdict))
                 next_print += print_every_s
@@ -60,7 +65,9 @@ def dry_run(exp, devices: DeviceSet, duration: float | None, out=print, stop=lam
     finally:
         devices.stop()
     out(f"dry-run: {k} cycles; supervisor at the end: {verdict}")
-    return 0 if verdict == "ok" else 3
+    if first is not None:
+        out(f"dry-run: the supervisor objected in {objected} of {k} cycles, first at t={first[0]:.2f} s: {first[1]}")
+    return 0 if verdict == "ok" and first is None else 3
 
 
 def dry_run_line(t: float, r, lk: Linkage, verdict: str) -> str:

@@ -227,7 +227,10 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         "events": proc.events,
     }
     if complete:
-        result["metrics"] = metrics_of(exp, data).as_dict()
+        m = metrics_of(exp, data)
+        result["metrics"] = m.as_dict()
+        result["metrics_arrival_window_s"] = list(m.arrival_window)
+        result["metrics_notes"] = list(m.notes)
     text = json.dumps(result, indent=2)
     try:
         tmp = run_dir / "result.json.tmp"

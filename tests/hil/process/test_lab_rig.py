@@ -17,19 +17,24 @@ def lab(tmp_path, text=SLOW_OK, extra="") -> str:
     return write(tmp_path, "lab.toml", text + "\n" + extra)
 
 
+def emulated(bus_args) -> bool:
+    return bus_args[0][1] == "socketcan"
+
+
+def short_if_emulated(bus_args) -> str:
+    """Under emulation a 15 s lockstep run costs minutes; 3 s prove bit-identity there just as well
+    (Table II needs the whole 15 s experiment, so it is compared on the host lane)."""
+    return "[trajectory]\nduration = 3.0\n" if emulated(bus_args) else ""
+
+
 def test_lockstep_case5_through_cia402_and_dbc_is_the_offline_run_bit_for_bit(start_process, bus_args, tmp_path):
-    cfg = lab(tmp_path)
+    cfg = lab(tmp_path, extra=short_if_emulated(bus_args))
     ctl, rig = run_pair(start_process, bus_args, tmp_path, "lab", config=cfg)
     res, data = load_run(tmp_path / "lab")
     assert ctl.p.returncode == 0 and res["complete"], ctl.output
     off = run_offline(load_config(cfg), 5)
     for col, v in off.data.items():
         assert np.array_equal(data[col], v), col
-    # ... and protocol v1's offline run agrees within the tolerances of the lockstep tests
-    v1 = run_offline(load_config(None), 5).metrics
-    m = res["metrics"]
-    assert abs(m["max_overshoot"] - v1.max_overshoot) < 0.005 and abs(m["steady_state_error"] - v1.steady_state_error) < 0.002
-    assert abs(m["sway_peak_to_peak"] - v1.sway_peak_to_peak) < 0.05
     dev = res["devices"]
     assert dev["cia402"]["mode"] == "CYCLIC_SYNC_TORQUE" and dev["cia402"]["heartbeats"] > 0
     assert dev["dbc"]["frames_accepted"] >= res["cycles"] and sum(res["frames_rejected"].values()) == 0
@@ -38,13 +43,20 @@ def test_lockstep_case5_through_cia402_and_dbc_is_the_offline_run_bit_for_bit(st
     assert len(syncs) >= res["cycles"]
     s = rig.summary()
     assert s["devices"]["Cia402Node"]["nmt_state"] == "OPERATIONAL" and s["plant_steps"] == res["cycles"]
+    if emulated(bus_args):
+        return
+    # ... and protocol v1's offline run agrees within the tolerances of the lockstep tests
+    v1 = run_offline(load_config(None), 5).metrics
+    m = res["metrics"]
+    assert abs(m["max_overshoot"] - v1.max_overshoot) < 0.005 and abs(m["steady_state_error"] - v1.steady_state_error) < 0.002
+    assert abs(m["sway_peak_to_peak"] - v1.sway_peak_to_peak) < 0.05
     print(f"FIGURE lab lockstep case 5: overshoot {m['max_overshoot']:.5f} m, SSE {m['steady_state_error']:.6f} m, "
           f"sway p-p {m['sway_peak_to_peak']:.4f} deg (v1 offline {v1.max_overshoot:.5f} / {v1.steady_state_error:.6f} "
           f"/ {v1.sway_peak_to_peak:.4f})")
 
 
 def test_injected_drive_fault_is_an_emcy_in_the_stop_reason_and_fault_reset_clears_it(start_process, bus_args, tmp_path):
-    cfg = lab(tmp_path)
+    cfg = lab(tmp_path, extra=short_if_emulated(bus_args))
     rig = start_process("rig", *bus_args[0], "--lockstep", "--config", cfg, "--inject-fault-at", "0.3")
     ctl = start_process("control", *bus_args[0], "--lockstep", "--config", cfg, "--case", "5",
                         "--run-dir", str(tmp_path / "a"))
@@ -104,7 +116,7 @@ def test_realtime_case5_through_cia402_and_dbc(start_process, bus_args, tmp_path
 
 
 def test_lockstep_protocol_v1_sampled_on_sync_is_the_offline_run_bit_for_bit(start_process, bus_args, tmp_path):
-    cfg = write(tmp_path, "v1sync.toml", "[device.sync]\nenabled = true\n")
+    cfg = write(tmp_path, "v1sync.toml", "[device.sync]\nenabled = true\n" + short_if_emulated(bus_args))
     ctl, rig = run_pair(start_process, bus_args, tmp_path, "v1s", config=cfg)
     res, data = load_run(tmp_path / "v1s")
     assert ctl.p.returncode == 0 and res["complete"], ctl.output
