@@ -95,7 +95,7 @@ class ControllerConfig:
 class TrajectoryConfig:
     """LSPB travelling phase then the arrival phase (Table I)."""
 
-    start_position: float = 0.3   # not given in the paper; keeps J(q) in 0.85-1.3 m/rad (docs/controllers.md)
+    start_position: float = 0.3   # not given in the paper; keeps J(q) in 0.73-1.28 m/rad (docs/controllers.md)
     t0: float = 1.0               # initial time [s]
     t_ramp_up: float = 1.7        # t1 [s]
     t_cruise: float = 1.0         # t2 [s]

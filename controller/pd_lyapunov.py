@@ -1,13 +1,14 @@
 """Case 3: PD position control with a Lyapunov (energy) based anti-sway term.
 
-    x_ref'' = x_cmd'' - k_p e_x - k_d e_x' + k_theta cos(theta) e_theta'
+    v_as    = k_theta (sin theta - sin theta_cmd)          anti-sway trolley velocity
+    x_ref'' = x_cmd'' - k_p e_x - k_d (e_x' - v_as)
 
 The load's energy E = 1/2 m l^2 th'^2 + m g l (1 - cos th) obeys, by eq. (2),
-dE/dt = -m l cos(th) th' x''. With the anti-sway part of x'' equal to
-k_theta cos(th) th', that part contributes dE/dt = -m l k_theta cos^2(th) th'^2 <= 0:
-it only ever removes swing energy. The PD part is the usual stable trolley
-loop; k_theta is kept well below the PD bandwidth so the two time scales do
-not fight (docs/controllers.md gives the linearised eigenvalues).
+dE/dt = -m l cos(th) th' x''. A trolley acceleration k_theta cos(th) th' would give
+dE/dt = -m l k_theta cos^2(th) th'^2 <= 0, but added directly to a stiff PD it is
+turned by the PD loop and pumps energy in. So the PD tracks the trolley velocity
+v_as instead, whose derivative is that energy-removing acceleration; at rest the
+position loop is the usual PD (docs/controllers.md: reasoning, linearised eigenvalues).
 """
 from __future__ import annotations
 

@@ -29,9 +29,20 @@ Euler-Lagrange with the generalised forces
     Q_q     = N (K_t I - T_dis) - N^2 D q_dot + J (F_trolley + F_wind)   (eqs. 6-11 at the crank)
     Q_theta = l cos(theta) F_wind - c_sway theta_dot
 gives, in x-terms, exactly the paper's eqs. (1)-(2) plus the actuator
-dynamics (6)-(11). F_trolley = -d_vx x_dot - F_c tanh(x_dot / v_eps) is viscous
-plus (smoothed) Coulomb friction. Integrator: classical RK4 with a fixed
-sub-step `physics_dt`; disturbances are held constant over one sub-step.
+dynamics (6)-(11). Integrator: classical RK4 with a fixed sub-step `physics_dt`;
+disturbances are held constant over one sub-step.
+
+Rail friction F_trolley, `friction_model`:
+  * "smooth": -d_vx x_dot - F_c tanh(x_dot / v_eps): viscous plus smoothed Coulomb, no stick.
+  * "stick_slip" (Karnopp's stick/slip switch with a Stribeck curve): a mode in the state.
+    Stuck: x_dot = 0 exactly, and the rail holds whatever force F_hold keeps the trolley still
+    (the drive, the drag torque, the swinging load's reaction) while |F_hold| <= F_s; the load
+    swings about the held trolley (the braked equations). Slipping: -d_vx x_dot - sgn F_k(|x_dot|),
+    F_k(v) = F_c + (F_s - F_c) exp(-(v / v_s)^2), the direction sgn held over a sub-step (like the
+    disturbances). A sub-step that ends with the velocity at or through zero ends stuck (x_dot := 0,
+    the error is at most one sub-step's deceleration) if |F_hold| <= F_s there; otherwise the trolley
+    reverses and slips on. So there is no creep under a force below F_s, no stiff zero-velocity band
+    and no numerical chattering at rest.
 """
 from __future__ import annotations
 
@@ -54,8 +65,11 @@ class RigParams:
     rope_length: float = 0.64        # l [m]
     gravity: float = 9.807           # g [m/s^2]
     trolley_damping: float = 2.5     # d_vx [N s/m]
-    coulomb_friction: float = 0.0    # F_c [N] on the trolley
-    friction_velocity: float = 0.01  # v_eps [m/s] of the tanh-smoothed Coulomb friction
+    friction_model: str = "smooth"   # rail friction: "smooth" (tanh Coulomb) or "stick_slip" (module docstring)
+    coulomb_friction: float = 0.0    # F_c [N]: kinetic (Coulomb) friction on the trolley
+    friction_velocity: float = 0.01  # v_eps [m/s] of the tanh-smoothed Coulomb friction ("smooth")
+    static_friction: float = 0.0     # F_s [N]: breakaway force, >= F_c ("stick_slip")
+    stribeck_velocity: float = 0.01  # v_s [m/s]: the Stribeck drop from F_s to F_c ("stick_slip")
     sway_damping: float = 0.0        # c_sway [N m s/rad] on the rope joint
     motor_inertia: float = 1.0e-4    # J_m [kg m^2] at the motor shaft
     motor_damping: float = 1.0e-4    # D [N m s/rad] at the motor shaft
@@ -73,7 +87,13 @@ class RigParams:
                      "torque_constant", "gear_ratio", "physics_dt", "friction_velocity"):
             v = getattr(self, name)
             require(math.isfinite(v) and v > 0, name, v, "must be a finite number > 0")
-        for name in ("trolley_damping", "coulomb_friction", "sway_damping", "motor_damping"):
+        require(self.friction_model in ("smooth", "stick_slip"), "friction_model", self.friction_model,
+                "must be 'smooth' or 'stick_slip'")
+        require(math.isfinite(self.stribeck_velocity) and self.stribeck_velocity > 0, "stribeck_velocity",
+                self.stribeck_velocity, "must be a finite number > 0")
+        require(self.static_friction == 0 or self.static_friction >= self.coulomb_friction, "static_friction",
+                self.static_friction, f"must be 0 or >= coulomb_friction = {self.coulomb_friction} N (breakaway >= kinetic)")
+        for name in ("trolley_damping", "coulomb_friction", "sway_damping", "motor_damping", "static_friction"):
             v = getattr(self, name)
             require(math.isfinite(v) and v >= 0, name, v, "must be a finite number >= 0")
         lo, hi = self.l2 - self.l1, self.l2 + self.l1
@@ -83,6 +103,15 @@ class RigParams:
                 self.initial_position, "must lie between travel_min and travel_max")
         require(abs(self.initial_sway) < math.pi / 2, "initial_sway", self.initial_sway, "must be within +-pi/2 rad")
         require(self.physics_dt <= 0.002, "physics_dt", self.physics_dt, "must be <= 2 ms for RK4 accuracy")
+        if self.friction_model == "smooth":
+            # near rest the tanh law is a viscous damper of slope F_peak / v_eps; RK4 is stable for
+            # h c / m < 2.78 on a real pole (m: the trolley and the load, the motor only adds inertia)
+            slope = max(self.coulomb_friction, self.static_friction) / self.friction_velocity
+            stiff = slope * self.physics_dt / (self.trolley_mass + self.load_mass)
+            require(stiff < 2.5, "friction_velocity", self.friction_velocity,
+                    f"too small for the friction force and physics_dt: the smoothed friction is a damper of "
+                    f"{slope:.0f} N s/m near rest, which RK4 cannot integrate at {self.physics_dt} s "
+                    f"(h c / m = {stiff:.2f} >= 2.5); raise it, lower physics_dt, or use friction_model = 'stick_slip'")
 
     @property
     def linkage(self) -> Linkage:
@@ -120,6 +149,7 @@ class PlantState:
     theta_dot: float = 0.0  # [rad/s]
     wind: float = 0.0       # current wind force on the load [N]
     at_stop: bool = False   # the trolley is against an end stop
+    stuck: bool = True      # "stick_slip": the rail holds the trolley still (mode of the friction model)
 
 
 class CranePlant:
@@ -137,6 +167,8 @@ class CranePlant:
         self._k = (p.l1, p.l1 ** 2, p.l2 ** 2, p.load_mass, p.rope_length, N, p.trolley_mass + p.load_mass,
                    p.motor_inertia * N * N, p.torque_constant, N * N * p.motor_damping, p.trolley_damping,
                    p.coulomb_friction, p.friction_velocity, p.sway_damping, p.load_mass * p.gravity)
+        self._stick_slip = p.friction_model == "stick_slip"
+        self._stribeck = 0.0 if self._stick_slip else max(0.0, p.static_friction - p.coulomb_friction)
         self.state = PlantState()
         self.reset()
 
@@ -184,7 +216,7 @@ class CranePlant:
         return self.d.actuator_torque if t >= self.d.actuator_torque_start else 0.0
 
     # --- dynamics -----------------------------------------------------------
-    def _accel(self, q, qd, th, thd, current, t_dis, f_wind):
+    def _accel(self, q, qd, th, thd, current, t_dis, f_wind, sgn=0.0):
         """(q_ddot, theta_ddot) from the Euler-Lagrange equations (module docstring)."""
         l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self._k
         c, s = math.cos(q), math.sin(q)
@@ -194,6 +226,9 @@ class CranePlant:
         Jq = -l1 * s + l1sq * ((c * c - s * s) / r - l1sq * s * s * c * c / (r2 * r))
         cth, sth = math.cos(th), math.sin(th)
         xd = J * qd
+        if self._stribeck:
+            v = xd / self.p.stribeck_velocity
+            fc = fc + self._stribeck * math.exp(-v * v)                    # static peak at rest
         f_trolley = -dvx * xd - fc * math.tanh(xd / veps)
         q_force = N * (kt * current - t_dis) - nnd * qd + J * (f_trolley + f_wind)
         m11 = jeq + mt * J * J
@@ -204,7 +239,40 @@ class CranePlant:
         det = m11 * m22 - m12 * m12
         return (rhs1 * m22 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det
 
-    def _accel_braked(self, q, qd, th, thd, current, t_dis, f_wind):
+    def _accel_slip(self, q, qd, th, thd, current, t_dis, f_wind, sgn):
+        """_accel with the stick-slip rail slipping in direction `sgn` (+-1, held over the sub-step)."""
+        l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self._k
+        p = self.p
+        c, s = math.cos(q), math.sin(q)
+        r2 = l2sq - l1sq * c * c
+        r = math.sqrt(r2)
+        J = l1 * c + l1sq * s * c / r                                      # eq. 13 (corrected)
+        Jq = -l1 * s + l1sq * ((c * c - s * s) / r - l1sq * s * s * c * c / (r2 * r))
+        cth, sth = math.cos(th), math.sin(th)
+        xd = J * qd
+        v = xd / p.stribeck_velocity
+        f_trolley = -dvx * xd - sgn * (fc + (p.static_friction - fc) * math.exp(-v * v))   # Stribeck
+        q_force = N * (kt * current - t_dis) - nnd * qd + J * (f_trolley + f_wind)
+        m11 = jeq + mt * J * J
+        m12 = m * l * cth * J
+        m22 = m * l * l
+        rhs1 = q_force - mt * J * Jq * qd * qd + m * l * sth * J * thd * thd
+        rhs2 = l * cth * f_wind - csw * thd - m * l * cth * Jq * qd * qd - mg * l * sth
+        det = m11 * m22 - m12 * m12
+        return (rhs1 * m22 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det
+
+    def hold_force(self, q, th, thd, current, t_dis, f_wind) -> float:
+        """The rail force [N] that keeps the trolley at rest (q_dot = q_ddot = 0): from the q
+        equation with q_ddot = 0 and theta_ddot from the braked pendulum, m12 thdd = Q_q + J F."""
+        l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self._k
+        c, s = math.cos(q), math.sin(q)
+        J = l1 * c + l1sq * s * c / math.sqrt(l2sq - l1sq * c * c)
+        cth, sth = math.cos(th), math.sin(th)
+        rhs1 = N * (kt * current - t_dis) + J * f_wind + m * l * sth * J * thd * thd
+        thdd = (l * cth * f_wind - csw * thd - mg * l * sth) / (m * l * l)
+        return (m * l * cth * J * thdd - rhs1) / J
+
+    def _accel_braked(self, q, qd, th, thd, current, t_dis, f_wind, sgn=0.0):
         """(0, theta_ddot) with the crank held by the brake (module docstring)."""
         m, l, csw, mg = self._k[3], self._k[4], self._k[13], self._k[14]
         return 0.0, (l * math.cos(th) * f_wind - csw * thd - mg * l * math.sin(th)) / (m * l * l)
@@ -215,26 +283,45 @@ class CranePlant:
         s = self.state
         n = max(1, int(math.ceil(dt / self.p.physics_dt - 1e-9)))
         h = dt / n
-        acc = self._accel_braked if brake else self._accel
         if brake:
             s.q_dot = 0.0
         q, qd, th, thd, t = s.q, s.q_dot, s.theta, s.theta_dot, s.t
         hit_stop = False
+        stick_slip, stuck, f_s, sgn = self._stick_slip, s.stuck, self.p.static_friction, 0.0
         for _ in range(n):
             td = self._torque_dis_at(t)
             fw = self._wind_at(t, h)
-            a1, b1 = acc(q, qd, th, thd, current, td, fw)
+            if brake:
+                acc = self._accel_braked
+            elif not stick_slip:
+                acc = self._accel
+            else:
+                if stuck or qd == 0.0:
+                    f_hold = self.hold_force(q, th, thd, current, td, fw)
+                    stuck = abs(f_hold) <= f_s
+                    sgn = -1.0 if f_hold > 0 else 1.0          # it would move against the force that holds it
+                else:
+                    sgn = 1.0 if qd > 0 else -1.0
+                if stuck:
+                    qd = 0.0
+                    acc = self._accel_braked
+                else:
+                    acc = self._accel_slip
+            a1, b1 = acc(q, qd, th, thd, current, td, fw, sgn)
             h2 = 0.5 * h
-            a2, b2 = acc(q + h2 * qd, qd + h2 * a1, th + h2 * thd, thd + h2 * b1, current, td, fw)
+            a2, b2 = acc(q + h2 * qd, qd + h2 * a1, th + h2 * thd, thd + h2 * b1, current, td, fw, sgn)
             a3, b3 = acc(q + h2 * (qd + h2 * a1), qd + h2 * a2, th + h2 * (thd + h2 * b1), thd + h2 * b2,
-                         current, td, fw)
+                         current, td, fw, sgn)
             a4, b4 = acc(q + h * (qd + h2 * a2), qd + h * a3, th + h * (thd + h2 * b2), thd + h * b3,
-                         current, td, fw)
+                         current, td, fw, sgn)
             q += h * (qd + h * (a1 + a2 + a3) / 6.0)
             qd += h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
             th += h * (thd + h * (b1 + b2 + b3) / 6.0)
             thd += h * (b1 + 2.0 * b2 + 2.0 * b3 + b4) / 6.0
             t += h
+            if stick_slip and not brake and not stuck and qd * sgn <= 0.0 and \
+                    abs(self.hold_force(q, th, thd, current, td, fw)) <= f_s:
+                qd, stuck = 0.0, True                  # came to rest within the sub-step, and the rail holds it
             if q < self.q_min or q > self.q_max:   # inelastic end stop
                 q = min(max(q, self.q_min), self.q_max)
                 if (q == self.q_min and qd < 0) or (q == self.q_max and qd > 0):
@@ -242,5 +329,5 @@ class CranePlant:
                 hit_stop = True
             s.wind = fw
         s.at_stop = hit_stop                       # any sub-step of this step touched an end stop
-        s.q, s.q_dot, s.theta, s.theta_dot, s.t = q, qd, th, thd, t
+        s.q, s.q_dot, s.theta, s.theta_dot, s.t, s.stuck = q, qd, th, thd, t, stuck
         return s

@@ -5,10 +5,12 @@
   * the rig is heavier and more damped than the nominal model (m_x 3.5 vs 3.0 kg,
     d_vx 3.0 vs 2.5 kg/s), and its crank-axis inertia J_m N^2 + (m_x+m) J(q)^2
     varies with q while the nominal M~ is a constant;
-  * Coulomb friction of 6 N on the rail, nearly sticking (v_eps = 2 mm/s);
+  * a rail that sticks: Stribeck friction, 6 N kinetic rising to 10 N at rest
+    (v_s = 30 mm/s, smoothed over v_eps = 2 mm/s), so a trolley short of authority
+    stalls with its load swinging (case 1);
   * a drag torque of 0.85 N m on the motor shaft from t = 1 s (e.g. a dragging
     brake or cable carrier): about 21 A at the crank. That is more than case 1's
-    switching term eta_x can supply (~16 A at the end of travel) and less than
+    switching term eta_x can supply (10.5-18.1 A along the travel) and less than
     case 2's 2 eta_x: the paper's "switching gain not high enough to compensate
     the external disturbance".
 """
@@ -23,6 +25,8 @@ SCENARIOS: dict[str, dict[str, dict]] = {
             "trolley_mass": 3.5,
             "trolley_damping": 3.0,
             "coulomb_friction": 6.0,
+            "static_friction": 10.0,
+            "stribeck_velocity": 0.03,
             "friction_velocity": 0.002,
         },
         "disturbances": {

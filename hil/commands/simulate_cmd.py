@@ -1,6 +1,7 @@
 """`hil simulate --case N|all`: the offline simulator (no bus), Table II next to the paper's."""
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -14,13 +15,46 @@ def add_subparser(sub) -> None:
     p.add_argument("--case", default="all", help="1-5 or all (default: all)")
     p.add_argument("--out", default="runs/simulate", help="folder for the CSV time series and plots")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--findings", action="store_true",
+                   help="check the paper's Section IV findings and Table II ordering (needs --case all); "
+                        "prints a Markdown table (docs/scenarios.md)")
+    p.add_argument("--robustness", action="store_true",
+                   help="with --findings: repeat them with the scenario's parameters moved +-20 %% (24 points)")
     add_config_options(p)
     p.set_defaults(func=run)
+
+
+def print_findings(cfg, cases, results, data, with_robustness: bool) -> None:
+    from hil.offline.findings import CaseFigures, evaluate, findings_table, robustness
+    from hil.offline.simulate import figures_of
+    tr = cfg.trajectory
+    figs = {c: CaseFigures.of(data[c], results[c], tr.t0, tr.t_travel, abs(tr.end_position - tr.start_position))
+            for c in cases}
+    found = evaluate(figs)
+    print(f"\nSection IV findings, scenario '{cfg.scenario}' (hil simulate --case all --findings):\n")
+    print(findings_table(found))
+    if with_robustness:
+        def progress(i, n):
+            print(f"robustness: {i}/{n} perturbed scenarios", end="\r" if sys.stdout.isatty() and i < n else "\n",
+                  flush=True)
+        rb = robustness(cfg, figures_of, found, progress=progress)
+        held = [f for f in found if f.holds]
+        print(f"\n\nWith the scenario's parameters moved +-20 % ({rb.points} points: each of "
+              "trolley_mass, trolley_damping, coulomb_friction, static_friction, stribeck_velocity, "
+              "actuator_torque alone to -20 % and +20 %, and 12 random points in the box), "
+              f"all {len(held)} findings that hold here hold together at {rb.all_hold} of {rb.points} "
+              f"points ({rb.all_hold / rb.points:.0%}). Per finding:\n")
+        print("| finding | holds at nominal | holds at |\n|---|---|---|")
+        for f in found:
+            print(f"| {f.key} | {'yes' if f.holds else 'no'} | {rb.per_finding[f.key]} / {rb.points} |")
 
 
 def run(args) -> int:
     cfg = config_from_args(args)
     cases = parse_cases(args.case)
+    if args.findings and tuple(cases) != (1, 2, 3, 4, 5):
+        print("error: --findings compares all five cases: use --case all", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results, data = {}, {}
@@ -35,6 +69,8 @@ def run(args) -> int:
     print()
     print(f"Table II, scenario '{cfg.scenario}' (sim) next to the paper's published values (paper):")
     print(table_ii(results))
+    if args.findings:
+        print_findings(cfg, cases, results, data, args.robustness)
     png = None if args.no_plots else write_plots(out / "plots.png", data)
     print(f"\ntime series: {out}/case*.csv" + (f"; plots: {png}" if png else
           ("" if args.no_plots else "; plots skipped (pip install 'crane-hil[plot]' for matplotlib)")))

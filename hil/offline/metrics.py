@@ -66,7 +66,7 @@ class Metrics:
 def compute_metrics(t: np.ndarray, position_error: np.ndarray, sway_angle: np.ndarray, current: np.ndarray,
                     t0: float, t_travel: float, current_limit: float = math.inf,
                     cfg: MetricsConfig = MetricsConfig()) -> Metrics:
-    """t [s], position_error = x_cmd - x [m], sway_angle [rad], current = current_cmd [A]; t0 / t_travel: the
+    """t [s], position_error e_x = x - x_cmd [m], sway_angle [rad], current = current_cmd [A]; t0 / t_travel: the
     trajectory's start and the end of its travelling phase [s]; current_limit [A] for the saturation share."""
     t = np.asarray(t, float)
     e = np.asarray(position_error, float)

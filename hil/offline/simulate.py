@@ -58,3 +58,14 @@ def metrics_of(cfg: ExperimentConfig, data: dict[str, np.ndarray]) -> Metrics:
     tr = cfg.trajectory
     return compute_metrics(data["time"], data["position_error"], data["sway_angle"], data["current_cmd"],
                            tr.t0, tr.t_travel, cfg.controller.current_limit, cfg.metrics)
+
+
+def figures_of(cfg: ExperimentConfig, cases=(1, 2, 3, 4, 5)) -> dict:
+    """The five cases run offline, as the figures the Section IV findings compare (hil/offline/findings.py)."""
+    from hil.offline.findings import CaseFigures
+    tr = cfg.trajectory
+    out = {}
+    for c in cases:
+        r = run_offline(cfg, c)
+        out[c] = CaseFigures.of(r.data, r.metrics, tr.t0, tr.t_travel, abs(tr.end_position - tr.start_position))
+    return out

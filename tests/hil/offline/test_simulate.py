@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from hil.config import load_config
+from hil.offline.findings import CaseFigures, evaluate
 from hil.offline.simulate import run_offline
 
 
@@ -16,6 +17,32 @@ def test_case1_fails_with_a_large_steady_state_error(runs):
     m = {c: r.metrics for c, r in runs.items()}
     assert abs(m[1].steady_state_error) > 0.05
     assert abs(m[1].steady_state_error) > 20 * max(abs(m[c].steady_state_error) for c in (2, 4, 5))
+
+
+def test_case1_stalls_short_of_the_target_with_the_load_swinging_as_in_the_paper(runs):
+    """Table II: case 1 ends 0.2 m off with 1.7 deg of arrival swing. With stiction the trolley stalls
+    (creeps < 5 mm/s) while the load keeps swinging about it."""
+    d, m = runs[1].data, runs[1].metrics
+    t, x = d["time"], d["trolley_position"]
+    late = t >= 10.0
+    assert abs(d["position_error"][-1]) > 0.1                                  # never reaches the target
+    assert (x[late][-1] - x[late][0]) / 5.0 < 0.005                           # stalled [m/s]
+    assert 1.7 / 2 <= m.sway_peak_to_peak <= 1.7 * 2
+
+
+# the Section IV findings the `paper` scenario reproduces (docs/scenarios.md lists all, and why the others do not)
+HOLD_ON_PAPER = {"case1_fails", "case1_swings", "cases2to5_track", "travel_sway_4_eq_5", "arrival_sway_most_3",
+                 "case2_sway_dies_out", "arrival_sway_4_eq_5", "fastest_convergence_4_5", "overshoot_most_2",
+                 "sse_most_3", "chatter_most_2", "chatter_4_less_but_present", "case5_chattering_free",
+                 "table2_sse_order", "table2_sway_order", "table2_case1_worst"}
+
+
+def test_the_findings_docs_scenarios_claims_for_the_paper_scenario_hold(runs):
+    tr = load_config().trajectory
+    figs = {c: CaseFigures.of(r.data, r.metrics, tr.t0, tr.t_travel, tr.end_position - tr.start_position)
+            for c, r in runs.items()}
+    held = {f.key for f in evaluate(figs) if f.holds}
+    assert held == HOLD_ON_PAPER
 
 
 def test_case2_cures_it_with_visible_chattering(runs):

@@ -29,6 +29,16 @@ def realtime_only(bus_args):
         pytest.skip("timing is not meaningful under emulation")
 
 
+def emulated(bus_args) -> bool:
+    return bus_args[0][1] == "socketcan"
+
+
+def short_if_emulated(bus_args) -> str:
+    """Under emulation a 15 s lockstep run costs minutes; 6 s (the move and a little of the arrival)
+    prove bit-identity there just as well. Table II needs the whole 15 s experiment: the host lane."""
+    return "[trajectory]\nduration = 6.0\n" if emulated(bus_args) else ""
+
+
 def write(tmp_path, name, text):
     p = tmp_path / name
     p.write_text(text)
@@ -78,10 +88,11 @@ def run_pair(start_process, bus_args, tmp_path, tag, case=5, lockstep=True, conf
 # --- lockstep ------------------------------------------------------------------
 
 def test_lockstep_case5_reproduces_the_offline_simulator_exactly_and_repeatably(start_process, bus_args, tmp_path):
-    ctl, _ = run_pair(start_process, bus_args, tmp_path, "a")
+    cfg = write(tmp_path, "c.toml", short_if_emulated(bus_args))
+    ctl, _ = run_pair(start_process, bus_args, tmp_path, "a", config=cfg)
     assert ctl.p.returncode == 0, ctl.output
     res_a, data_a = load_run(tmp_path / "a")
-    off = run_offline(load_config(), 5)
+    off = run_offline(load_config(cfg), 5)
     # Same plant, sensors, quantisation and ordering: the bus adds nothing but transport.
     # (CSV keeps 17 significant digits, so equality is exact.)
     for col in ("trolley_position", "sway_angle", "current_cmd"):
@@ -91,9 +102,9 @@ def test_lockstep_case5_reproduces_the_offline_simulator_exactly_and_repeatably(
     frames = check_recording_complete(tmp_path / "a", res_a, data_a)
     disable_commands_at_end(frames)
     assert res_a["frames_lost"] == 0 and sum(res_a["frames_rejected"].values()) == 0
-    if bus_args[0][1] == "socketcan":
-        return   # equal to the offline run already; a second 15 s run costs ~5 min in a loaded VM
-    ctl_b, _ = run_pair(start_process, bus_args, tmp_path, "b")
+    if emulated(bus_args):
+        return   # equal to the offline run already; a second run costs minutes in a loaded VM
+    ctl_b, _ = run_pair(start_process, bus_args, tmp_path, "b", config=cfg)
     res_b, _ = load_run(tmp_path / "b")
     assert res_b["metrics"] == res_a["metrics"]
 

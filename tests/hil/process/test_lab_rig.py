@@ -6,7 +6,8 @@ import pytest
 from hil.config import load_config
 from hil.offline.simulate import run_offline
 from tests.drivers.test_dbc_sensor import LAB
-from tests.hil.process.test_control import TOLERANT, check_recording_complete, load_run, realtime_only, run_pair, write
+from tests.hil.process.test_control import (TOLERANT, check_recording_complete, emulated, load_run, realtime_only,
+                                            run_pair, short_if_emulated, write)
 
 # the lab file, with a heartbeat limit a loaded machine (or the emulating VM) cannot trip by starving a process
 LAB_TEXT = LAB.read_text().replace('file = "lab_psd.dbc"', f'file = "{LAB.parent / "lab_psd.dbc"}"')
@@ -15,16 +16,6 @@ SLOW_OK = LAB_TEXT.replace("heartbeat_timeout_ms = 250.0", "heartbeat_timeout_ms
 
 def lab(tmp_path, text=SLOW_OK, extra="") -> str:
     return write(tmp_path, "lab.toml", text + "\n" + extra)
-
-
-def emulated(bus_args) -> bool:
-    return bus_args[0][1] == "socketcan"
-
-
-def short_if_emulated(bus_args) -> str:
-    """Under emulation a 15 s lockstep run costs minutes; 3 s prove bit-identity there just as well
-    (Table II needs the whole 15 s experiment, so it is compared on the host lane)."""
-    return "[trajectory]\nduration = 3.0\n" if emulated(bus_args) else ""
 
 
 def test_lockstep_case5_through_cia402_and_dbc_is_the_offline_run_bit_for_bit(start_process, bus_args, tmp_path):
