@@ -43,3 +43,16 @@ def test_sway_reference_solves_eq2_and_is_zero_in_arrival():
     # accelerating forward swings the load backwards (eq. 2 sign)
     assert TR.sample(1.3).sway < 0
     assert TR.sample(6.0).sway == 0.0 and TR.sample(6.0).sway_rate == 0.0
+
+
+def test_asymmetric_ramps_still_arrive_at_rest_at_the_end_position():
+    cfg = TrajectoryConfig(t_ramp_up=1.0, t_ramp_down=2.5, duration=15.0)
+    tr = Trajectory(cfg)
+    # area under the trapezoid: v_max (t_up / 2 + t_cruise + t_down / 2), reached at t0 + t_up + t_cruise + t_down
+    t_end = cfg.t0 + 1.0 + cfg.t_cruise + 2.5
+    x, v, a = tr.lspb(t_end - 1e-9)
+    assert x == pytest.approx(cfg.start_position + cfg.v_max * (0.5 + cfg.t_cruise + 1.25), abs=1e-9)
+    assert v == pytest.approx(0.0, abs=1e-8) and a == pytest.approx(-cfg.v_max / 2.5)
+    t = np.arange(0.0, 15.0, 1e-4)
+    xs = np.array([tr.lspb(s)[0] for s in t])
+    assert np.max(np.abs(np.diff(xs))) < cfg.v_max * 1e-4 * 1.01            # no jump where the ramp ends
