@@ -18,7 +18,8 @@ from controller.errors import HilError
 from drivers.bus import describe
 from hil.config import ExperimentConfig, to_toml
 from hil.offline.metrics import Metrics
-from hil.offline.report import read_csv, table_ii, timing_text, write_plots
+from hil.offline.figures import write_case_figures
+from hil.offline.report import read_csv, table_ii, timing_text
 
 
 def bus_argv(kw: dict) -> list[str]:
@@ -162,7 +163,8 @@ class Demo:
         for c, r in results.items():
             self.out(f"\ncase {c}: {r['result']}; " + timing_text(r["timing"]))
         data = {c: read_csv(Path(r["run_dir"]) / "timeseries.csv") for c, r in done.items()}
-        png = write_plots(self.root / "plots.png", data) if data else None
+        tr = self.exp.trajectory
+        pngs = write_case_figures(self.root, data, self.exp, self.exp.metrics.arrival_window(tr.t_travel, tr.duration))
         self.out(f"\nrun folder: {self.root}  (per case: bus.log, timeseries.csv, timing.csv, result.json)"
-                 + (f"\nplots: {png}" if png else ""))
+                 + (f"\nfigures: {', '.join(p.name for p in pngs)}" if pngs else ""))
         self.out(f"again from the recording: hil report {self.root}/case*")

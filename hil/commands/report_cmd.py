@@ -6,14 +6,31 @@ from pathlib import Path
 
 from controller.errors import ConfigError
 from hil.config import load_config
-from hil.offline.report import frames_text, read_csv, table_ii, timing_text, write_plots
-from hil.offline.simulate import metrics_of
+from hil.offline.figures import write_case_figures, write_overlay
+from hil.offline.report import frames_text, read_csv, table_ii, timing_text
+from hil.offline.simulate import metrics_of, run_offline
 
 
 def add_subparser(sub) -> None:
     p = sub.add_parser("report", help="metrics, timing and plots of a recorded run folder")
     p.add_argument("run_dir", nargs="+", help="run folder(s) written by `hil control` or `hil demo`")
     p.set_defaults(func=run)
+
+
+def write_figures(run_dir: Path, result: dict, exp, data) -> str:
+    """Figs. 8-13 of the run, and the run over the offline simulator of the same case and configuration."""
+    if not len(data["time"]):
+        return "figures: none (no data recorded)"
+    case, tr = result["case"], exp.trajectory
+    window = exp.metrics.arrival_window(tr.t_travel, tr.duration)
+    stop = None if result["complete"] else float(data["time"][-1])
+    pngs = write_case_figures(run_dir, {case: data}, exp, window, {case: stop})
+    if not pngs:
+        return "figures: skipped (pip install 'crane-hil[plot]' for matplotlib)"
+    kind = "lockstep" if result["timing"].get("mode") == "lockstep" else "real time"
+    ov = write_overlay(run_dir / "fig_overlay.png", case, data, run_offline(exp, case).data,
+                       (f"{kind} over the bus", "offline simulator"), window, stop)
+    return "figures: " + ", ".join(str(p) for p in [*pngs, ov])
 
 
 def report(run_dir: Path) -> str:
@@ -44,8 +61,7 @@ def report(run_dir: Path) -> str:
         lines.append("  (stopped before the end: no Table II metrics)")
     lines.append(timing_text(result["timing"]))
     lines.append(frames_text(result))
-    png = write_plots(run_dir / "plots.png", {result["case"]: data}) if len(data["time"]) else None
-    lines.append(f"plots: {png}" if png else "plots: skipped (no data, or no matplotlib)")
+    lines.append(write_figures(run_dir, result, exp, data))
     return "\n".join(lines)
 
 

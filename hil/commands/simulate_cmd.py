@@ -6,15 +6,16 @@ import time
 from pathlib import Path
 
 from hil.commands.common import add_config_options, config_from_args, parse_cases
-from hil.offline.report import table_ii, write_csv, write_plots
+from hil.offline.figures import have_matplotlib, write_case_figures
+from hil.offline.report import table_ii, write_csv
 from hil.offline.simulate import run_offline
 
 
 def add_subparser(sub) -> None:
     p = sub.add_parser("simulate", help="run the paper's cases offline (controller + plant, no bus)")
     p.add_argument("--case", default="all", help="1-5 or all (default: all)")
-    p.add_argument("--out", default="runs/simulate", help="folder for the CSV time series and plots")
-    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--out", default="runs/simulate", help="folder for the CSV time series and figures")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--findings", action="store_true",
                    help="check the paper's Section IV findings and Table II ordering (needs --case all); "
                         "prints a Markdown table (docs/scenarios.md)")
@@ -71,7 +72,8 @@ def run(args) -> int:
     print(table_ii(results))
     if args.findings:
         print_findings(cfg, cases, results, data, args.robustness)
-    png = None if args.no_plots else write_plots(out / "plots.png", data)
-    print(f"\ntime series: {out}/case*.csv" + (f"; plots: {png}" if png else
-          ("" if args.no_plots else "; plots skipped (pip install 'crane-hil[plot]' for matplotlib)")))
+    window = next(iter(results.values())).arrival_window
+    pngs = [] if args.no_plots else write_case_figures(out, data, cfg, window)
+    print(f"\ntime series: {out}/case*.csv" + (f"; figures (Figs. 8-16): {out}/fig_*.png" if pngs else
+          ("" if args.no_plots or have_matplotlib() else "; figures skipped (pip install 'crane-hil[plot]' for matplotlib)")))
     return 0

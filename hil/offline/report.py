@@ -48,37 +48,6 @@ def read_csv(path: Path) -> dict[str, np.ndarray]:
     return {c: arr[:, j] for j, c in enumerate(cols)}
 
 
-def write_plots(path: Path, runs: dict[int, dict[str, np.ndarray]]) -> Path | None:
-    """The paper's Figs. 4-16 in one PNG (position, error, sway, current, sliding function), or None without matplotlib."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
-    fig, axes = plt.subplots(5, 1, figsize=(9, 13), sharex=True)
-    panels = [("trolley_position", "position [m]"), ("position_error", "position error [m]"),
-              ("sway_angle", "sway angle [deg]"), ("current_cmd", "current command [A]"),
-              ("sliding", "sliding function s_x")]
-    for case, d in runs.items():
-        t = d["time"]
-        for ax, (col, label) in zip(axes, panels):
-            y = np.degrees(d[col]) if col == "sway_angle" else d[col]
-            ax.plot(t, y, lw=0.8, label=f"case {case}")
-            ax.set_ylabel(label)
-    first = next(iter(runs.values()))
-    axes[0].plot(first["time"], first["trolley_position_cmd"], "k--", lw=0.8, label="command")
-    axes[2].plot(first["time"], np.degrees(first["sway_angle_cmd"]), "k--", lw=0.8, label="reference")
-    for ax in axes:
-        ax.grid(True, lw=0.3)
-    axes[0].legend(loc="lower right", fontsize=8)
-    axes[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
-
-
 def timing_text(t: dict) -> str:
     """The loop's timing figures from result.json, as a few lines."""
     def q(d, keys):

@@ -48,7 +48,8 @@ def test_demo_runs_a_case_prints_results_and_report_reproduces_them(start_proces
     assert rep.p.returncode == 0, text
     # the report recomputes the metrics from timeseries.csv: same overshoot as the run printed
     assert f"{res['metrics']['max_overshoot']:.4f}" in text
-    assert (case_dir / "plots.png").is_file() or "skipped" in text
+    for name in ("fig_case5.png", "fig_overlay.png"):           # Figs. 8-13, and the run over the offline one
+        assert (case_dir / name).stat().st_size > 10_000, name
 
 
 def test_demo_ctrl_c_stops_both_processes_and_keeps_the_recording(start_process, bus_args, tmp_path):

@@ -1,0 +1,146 @@
+"""The paper's figures (Figs. 8-16) from recorded or simulated runs, with matplotlib (extra `plot`).
+
+Per case (Figs. 8-13): command vs actual trolley position, position error, sway angle vs its
+reference, sliding function, motor current with the current limit and the DOB's disturbance
+estimate in amperes. Across cases (Figs. 14-16): position error, sway and current compared; the
+error and sway axes are symmetric-log so a failing case 1 (0.3 m) does not flatten cases 4-5
+(sub-millimetre), and the currents get one panel each (chattering cases would hide the others).
+Every panel marks the arrival window Table II reads; a safety stop is a red line. `overlay`
+draws two runs of one case on the same axes (real time vs offline).
+
+`figure_*` return matplotlib Figures (tests inspect them); `write_*` save PNGs and return their paths.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def have_matplotlib() -> bool:
+    try:
+        _plt()
+    except ImportError:
+        return False
+    return True
+
+
+def _mark(ax, window, stop):
+    ax.axvspan(*window, color="0.9", zorder=0, label="arrival window")
+    if stop is not None:
+        ax.axvline(stop, color="red", lw=1.0, label=f"safety stop {stop:.2f} s")
+    ax.grid(True, lw=0.3)
+
+
+def figure_case(case: int, d: dict[str, np.ndarray], cfg, window: tuple[float, float], stop: float | None = None):
+    """Figs. 8-13 for one case: five panels sharing the time axis."""
+    plt = _plt()
+    t = d["time"]
+    fig, ax = plt.subplots(5, 1, figsize=(8.5, 11), sharex=True)
+    fig.suptitle(f"case {case}")
+    ax[0].plot(t, d["trolley_position_cmd"], "k--", lw=0.8, label="command x_cmd")
+    ax[0].plot(t, d["trolley_position"], lw=0.9, label="trolley_position x")
+    ax[0].set_ylabel("position [m]")
+    ax[1].plot(t, d["position_error"] * 1e3, lw=0.9)
+    ax[1].set_ylabel("position error\ne_x = x - x_cmd [mm]")
+    ax[2].plot(t, np.degrees(d["sway_angle_cmd"]), "k--", lw=0.8, label="reference")
+    ax[2].plot(t, np.degrees(d["sway_angle"]), lw=0.9, label="sway_angle")
+    ax[2].set_ylabel("sway angle [deg]")
+    ax[3].plot(t, d["sliding"], lw=0.9)
+    ax[3].set_ylabel("sliding function s_x")
+    lim = cfg.controller.current_limit
+    ax[4].plot(t, d["current_cmd"], lw=0.6, label="current_cmd")
+    est = d["disturbance_estimate"] / cfg.controller.nominal.torque_per_amp
+    if np.any(est != 0):
+        ax[4].plot(t, est, lw=1.2, label="DOB estimate T^ / (G_r K_t~)")
+    for s in (lim, -lim):
+        ax[4].axhline(s, color="0.4", ls=":", lw=0.8)
+    ax[4].set_ylabel("motor current [A]")
+    ax[4].set_xlabel("time [s]")
+    for a in ax:
+        _mark(a, window, stop)
+    for a in (ax[0], ax[2], ax[4]):
+        a.legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def figure_compare(runs: dict[int, dict[str, np.ndarray]], cfg, window: tuple[float, float],
+                   stops: dict[int, float | None] | None = None):
+    """Figs. 14-16: position error and sway of all cases (symmetric-log axes), then one current panel per case."""
+    plt = _plt()
+    stops = stops or {}
+    n = len(runs)
+    fig, ax = plt.subplots(2 + n, 1, figsize=(8.5, 5 + 1.6 * n), sharex=True,
+                           gridspec_kw={"height_ratios": [2.2, 2.2] + [1] * n})
+    for case, d in runs.items():
+        ax[0].plot(d["time"], d["position_error"] * 1e3, lw=0.8, label=f"case {case}")
+        ax[1].plot(d["time"], np.degrees(d["sway_angle"]), lw=0.8, label=f"case {case}")
+    ax[0].set_yscale("symlog", linthresh=1.0)           # linear within +-1 mm, logarithmic beyond
+    ax[0].set_ylabel("position error [mm]\n(symlog)")
+    ax[1].set_yscale("symlog", linthresh=0.05)          # linear within the sway settling band
+    ax[1].set_ylabel("sway angle [deg]\n(symlog)")
+    ax[0].legend(loc="upper right", fontsize=7, ncol=n)
+    lim = cfg.controller.current_limit
+    for a, (case, d) in zip(ax[2:], runs.items()):
+        a.plot(d["time"], d["current_cmd"], lw=0.5)
+        for s in (lim, -lim):
+            a.axhline(s, color="0.4", ls=":", lw=0.8)
+        a.set_ylabel(f"case {case}\n[A]")
+        a.set_ylim(-1.1 * lim, 1.1 * lim)
+    for i, a in enumerate(ax):
+        case = list(runs)[i - 2] if i >= 2 else None
+        _mark(a, window, stops.get(case) if case is not None else None)
+    ax[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    return fig
+
+
+def figure_overlay(case: int, a: dict[str, np.ndarray], b: dict[str, np.ndarray], labels: tuple[str, str],
+                   window: tuple[float, float], stop: float | None = None):
+    """Two runs of one case on the same axes (e.g. real time over the bus vs the offline simulator)."""
+    plt = _plt()
+    fig, ax = plt.subplots(3, 1, figsize=(8.5, 7.5), sharex=True)
+    fig.suptitle(f"case {case}: {labels[0]} vs {labels[1]}")
+    for d, lab, style in ((b, labels[1], "k--"), (a, labels[0], "-")):
+        ax[0].plot(d["time"], d["position_error"] * 1e3, style, lw=0.8, label=lab)
+        ax[1].plot(d["time"], np.degrees(d["sway_angle"]), style, lw=0.8, label=lab)
+        ax[2].plot(d["time"], d["current_cmd"], style, lw=0.5, label=lab)
+    for a_, yl in zip(ax, ("position error [mm]", "sway angle [deg]", "motor current [A]")):
+        a_.set_ylabel(yl)
+        _mark(a_, window, stop)
+    ax[0].legend(loc="best", fontsize=7)
+    ax[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    return fig
+
+
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=90)
+    _plt().close(fig)
+    return path
+
+
+def write_case_figures(out: Path, runs: dict[int, dict[str, np.ndarray]], cfg, window,
+                       stops: dict[int, float | None] | None = None) -> list[Path]:
+    """fig_case<N>.png per case and, for several cases, fig_compare.png; [] without matplotlib."""
+    if not have_matplotlib():
+        return []
+    stops = stops or {}
+    paths = [_save(figure_case(c, d, cfg, window, stops.get(c)), out / f"fig_case{c}.png") for c, d in runs.items()]
+    if len(runs) > 1:
+        paths.append(_save(figure_compare(runs, cfg, window, stops), out / "fig_compare.png"))
+    return paths
+
+
+def write_overlay(path: Path, case: int, a, b, labels, window, stop=None) -> Path | None:
+    if not have_matplotlib():
+        return None
+    return _save(figure_overlay(case, a, b, labels, window, stop), path)

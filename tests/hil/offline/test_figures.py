@@ -1,0 +1,62 @@
+"""The paper's figures: what each panel shows, read back from the matplotlib Figures."""
+import numpy as np
+import pytest
+
+from hil.config import load_config
+from hil.offline.figures import figure_case, figure_compare, figure_overlay, write_case_figures
+from hil.offline.simulate import run_offline
+
+pytest.importorskip("matplotlib")
+
+
+@pytest.fixture(scope="module")
+def runs():
+    cfg = load_config()
+    return cfg, {c: run_offline(cfg, c).data for c in (1, 4, 5)}
+
+
+def spans(ax):
+    return [p for p in ax.patches if p.get_label() == "arrival window"]
+
+
+def test_per_case_figure_has_the_papers_five_panels_with_limits_window_and_dob(runs):
+    cfg, d = runs
+    fig = figure_case(5, d[5], cfg, (10.0, 15.0))
+    labels = [a.get_ylabel() for a in fig.axes]
+    assert [lab.split()[0] for lab in labels] == ["position", "position", "sway", "sliding", "motor"]
+    cur = fig.axes[4]
+    lim = cfg.controller.current_limit
+    assert sorted(line.get_ydata()[0] for line in cur.lines if line.get_linestyle() == ":") == [-lim, lim]
+    assert any("DOB" in line.get_label() for line in cur.lines)      # case 5 has a DOB: its estimate is drawn
+    assert all(len(spans(a)) == 1 for a in fig.axes)
+    box = spans(fig.axes[0])[0].get_window_extent().transformed(fig.axes[0].transData.inverted())
+    assert (box.x0, box.x1) == pytest.approx((10.0, 15.0))
+
+
+def test_a_safety_stop_is_marked_where_it_happened(runs):
+    cfg, d = runs
+    cut = {k: v[:3001] for k, v in d[5].items()}
+    fig = figure_case(5, cut, cfg, (10.0, 15.0), stop=3.0)
+    assert all(any(line.get_label().startswith("safety stop 3.00") for line in a.lines) for a in fig.axes)
+
+
+def test_the_comparison_keeps_cases_4_and_5_readable_beside_a_failing_case_1(runs):
+    cfg, d = runs
+    fig = figure_compare(d, cfg, (10.0, 15.0))
+    err, sway = fig.axes[0], fig.axes[1]
+    assert err.get_yscale() == "symlog" and sway.get_yscale() == "symlog"
+    # case 1's error is hundreds of mm, case 5's below one: on a symlog axis both span visible height
+    lo, hi = err.get_ylim()
+    e1 = np.abs(d[1]["position_error"]).max() * 1e3
+    e5 = np.abs(d[5]["position_error"][d[5]["time"] > 10]).max() * 1e3
+    assert e1 > 100 and e5 < 1 and max(-lo, hi) >= e1
+    assert len(fig.axes) == 2 + 3                                      # one current panel per case
+
+
+def test_overlay_and_files(runs, tmp_path):
+    cfg, d = runs
+    fig = figure_overlay(5, d[5], d[4], ("real time", "offline"), (10.0, 15.0))
+    assert {line.get_label() for line in fig.axes[0].lines} >= {"real time", "offline"}
+    paths = write_case_figures(tmp_path, d, cfg, (10.0, 15.0))
+    assert sorted(p.name for p in paths) == ["fig_case1.png", "fig_case4.png", "fig_case5.png", "fig_compare.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths)
