@@ -5,6 +5,7 @@ import argparse
 import sys
 
 from controller.errors import HilError
+from hil.provenance import version
 from hil.commands import (bench_cmd, config_cmd, control_cmd, demo_cmd, report_cmd, rig_cmd, scan_cmd, simulate_cmd,
                           watch_cmd)
 
@@ -14,6 +15,8 @@ COMMANDS = (demo_cmd, simulate_cmd, rig_cmd, control_cmd, scan_cmd, report_cmd, 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="crane-hil: HIL gateway over CAN for anti-sway crane control")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument("--version", action="version", version=f"%(prog)s (crane-hil) {version()}",
+                        help="print crane-hil's version and exit")
     sub = parser.add_subparsers(dest="command", required=True)
     for mod in COMMANDS:
         mod.add_subparser(sub)

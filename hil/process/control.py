@@ -84,6 +84,7 @@ class ControlProcess:
         self._last_answered: int | None = None
         self._last_sent: int | None = None
         self._t_start = time.monotonic()
+        self.t_cycle0: float | None = None         # time.monotonic() when cycle 0 began (timeseries time 0)
         self.window_max_jitter_us = 0.0             # for the progress display; reset by the reader
 
     # -- events ----------------------------------------------------------------
@@ -237,6 +238,7 @@ class ControlProcess:
         self._set_state("RUNNING")
         n = self.exp.n_steps
         clock = time.perf_counter
+        self.t_cycle0 = time.monotonic()
         for k in range(n + 1):
             t0 = clock()
             r = self._check(time.monotonic(), running=True)
@@ -266,6 +268,7 @@ class ControlProcess:
             j += 1
         self._set_state("RUNNING")
         base = base + (j + 1) * period
+        self.t_cycle0 = base                          # cycle k is due at base + k period
         timing = self.timing
         for k in range(n + 1):
             deadline = base + k * period

@@ -30,6 +30,7 @@ from runtime.realtime import apply_realtime, background_thread, restore_realtime
 from hil.process.control import TIMING_COLUMNS
 from runtime.recording import BusLog, CsvStream, TappedBus
 from hil.offline.simulate import metrics_of
+from hil.provenance import run_info, wall_clock_of
 from runtime.row import COL, COLUMNS
 from runtime.telemetry import Telemetry
 
@@ -150,10 +151,12 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     check_room(run_dir, exp.n_steps + 1)
+    info = run_info(f"{type(bus).__name__} ({getattr(bus, 'channel_info', '')})", channel)
     try:
         (run_dir / "config.toml").write_text(to_toml(exp))
+        (run_dir / "run_info.json").write_text(json.dumps(info, indent=2))
     except OSError as exc:
-        raise ConfigError(f"run folder {run_dir}: cannot write config.toml ({exc})") from None
+        raise ConfigError(f"run folder {run_dir}: cannot write config.toml / run_info.json ({exc})") from None
     try:
         csvs = CsvStream(run_dir, COLUMNS, TIMING_COLUMNS)
         log = BusLog(run_dir / "bus.log", channel=channel)
@@ -225,6 +228,9 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         "csv": csv_stats, "bus_log": recording, "telemetry": telemetry,
         "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
         "events": proc.events,
+        "run_info": info,
+        # timeseries.csv's time 0 on the wall clock (UTC): its rows are at this + time
+        "wall_clock_cycle0": wall_clock_of(proc.t_cycle0) if proc.t_cycle0 is not None else None,
     }
     if complete:
         m = metrics_of(exp, data)

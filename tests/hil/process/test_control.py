@@ -1,8 +1,11 @@
 """End to end over the bus: `hil control` against `hil rig`, in lockstep and in real time,
 and every safety stop triggered for real. The recording is checked from the run folder."""
+import datetime
 import json
+import shutil
 import signal
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -87,6 +90,19 @@ def run_pair(start_process, bus_args, tmp_path, tag, case=5, lockstep=True, conf
 
 # --- lockstep ------------------------------------------------------------------
 
+def check_provenance(run_dir, res):
+    """The run can be reproduced later: versions, revision, host, and timeseries time 0 on the wall clock."""
+    info = json.loads((run_dir / "run_info.json").read_text())       # written when the run started
+    assert res["run_info"] == info
+    assert info["versions"]["python-can"] == can.__version__ and info["versions"]["crane-hil"]
+    if shutil.which("git") and (Path(__file__).resolve().parents[3] / ".git").exists():
+        assert info["git_revision"] and len(info["git_revision"].split("+")[0]) == 40
+    start = datetime.datetime.fromisoformat(info["wall_clock_start"])
+    cycle0 = datetime.datetime.fromisoformat(res["wall_clock_cycle0"])
+    written = datetime.datetime.fromtimestamp((run_dir / "result.json").stat().st_mtime, datetime.timezone.utc)
+    assert start <= cycle0 <= written          # (lockstep runs faster than its own time axis)
+
+
 def test_lockstep_case5_reproduces_the_offline_simulator_exactly_and_repeatably(start_process, bus_args, tmp_path):
     cfg = write(tmp_path, "c.toml", short_if_emulated(bus_args))
     ctl, _ = run_pair(start_process, bus_args, tmp_path, "a", config=cfg)
@@ -102,6 +118,7 @@ def test_lockstep_case5_reproduces_the_offline_simulator_exactly_and_repeatably(
     frames = check_recording_complete(tmp_path / "a", res_a, data_a)
     disable_commands_at_end(frames)
     assert res_a["frames_lost"] == 0 and sum(res_a["frames_rejected"].values()) == 0
+    check_provenance(tmp_path / "a", res_a)
     if emulated(bus_args):
         return   # equal to the offline run already; a second run costs minutes in a loaded VM
     ctl_b, _ = run_pair(start_process, bus_args, tmp_path, "b", config=cfg)
