@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass, field
 
 import can
+import can.cli
 
 from controller.errors import ConfigError, HilError
 
@@ -38,24 +39,58 @@ class BusConfig:
     options: dict = field(default_factory=dict)   # further python-can Bus keyword arguments
 
 
+BUS_GROUP = ("bus: python-can's own options (can.cli.add_bus_arguments, as can.logger and can.player take them); "
+             "unset ones come from CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE and ~/.canrc, else vcan0, else crane_local")
+# the namespace attributes can.cli.add_bus_arguments may set besides interface/channel/bitrate
+_BUS_EXTRAS = ("fd", "data_bitrate", "timing", "can_filters")
+
+
 def add_bus_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("bus (as python-can's tools; also CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE and ~/.canrc)")
-    g.add_argument("-i", "--interface",
-                   help="python-can interface, e.g. socketcan, pcan, kvaser, crane_local (default without vcan0)")
-    g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0, PCAN_USBBUS1, or a multicast group")
-    g.add_argument("-b", "--bitrate", type=int, help="bitrate [bit/s] (protocol v1: 1000000)")
-    g.add_argument("--bus-opt", action="append", default=[], metavar="KEY=VALUE",
-                   help="extra python-can Bus argument, e.g. port=43200 or hop_limit=0 (repeatable)")
+    """python-can's bus flags exactly (-i -c -b --fd --data-bitrate --timing --filter --bus-kwargs), so a
+    command line that works for can.logger works here; plus --bus-opt, the older spelling of --bus-kwargs."""
+    can.cli.add_bus_arguments(p, filter_arg=True, group_title=BUS_GROUP)
+    p.add_argument("--bus-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="deprecated: use --bus-kwargs KEY=VALUE ... (repeatable)")
 
 
-def bus_config_from_args(args) -> BusConfig:
-    opts = {}
-    for item in getattr(args, "bus_opt", []) or []:
+def bus_config_from_args(args, warn=None) -> BusConfig:
+    opts = {k: getattr(args, k) for k in _BUS_EXTRAS if hasattr(args, k)}
+    opts.update(getattr(args, "bus_kwargs", None) or {})
+    legacy = getattr(args, "bus_opt", []) or []
+    if legacy:
+        (warn or (lambda t: print(f"warning: {t}", file=sys.stderr, flush=True)))(
+            "--bus-opt is deprecated: use python-can's --bus-kwargs KEY=VALUE ... (hil rig/control/demo/bench "
+            "take every python-can bus flag)")
+    for item in legacy:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise ConfigError(f"--bus-opt {item!r}: expected KEY=VALUE")
         opts[key] = can.util.cast_from_string(value)
-    return BusConfig(args.interface, args.channel, args.bitrate, opts)
+    return BusConfig(getattr(args, "interface", None), getattr(args, "channel", None), getattr(args, "bitrate", None),
+                     opts)
+
+
+def bus_argv(kw: dict) -> list[str]:
+    """python-can command-line flags that open exactly the bus `kw` (resolve()'s output) describes, for a
+    child process (hil demo, hil bench) to open the same bus."""
+    argv = ["-i", str(kw["interface"]), "-c", str(kw["channel"])]
+    extra = []
+    for k, v in kw.items():
+        if k in ("interface", "channel"):
+            continue
+        if k == "bitrate":
+            argv += ["-b", str(v)]
+        elif k == "fd":
+            argv += ["--fd"] if v else []
+        elif k == "data_bitrate":
+            argv += ["--data-bitrate", str(v)]
+        elif k == "timing":
+            argv += ["--timing", *(f"{a}={b}" for a, b in dict(v).items())]
+        elif k == "can_filters":
+            argv += ["--filter", *(f"{f['can_id']:x}:{f['can_mask']:x}" for f in v)]   # python-can's own encoding
+        else:
+            extra.append(f"{k}={v}")
+    return argv + (["--bus-kwargs", *extra] if extra else [])
 
 
 class ReceiveErrors:

@@ -17,7 +17,7 @@ from controller.linkage import Linkage
 from drivers.device_config import DeviceConfig
 from drivers.protocol_v1.codec import ProtocolConfig
 from hil.offline.metrics import MetricsConfig
-from runtime.config import RealtimeConfig, TelemetryConfig
+from runtime.config import RealtimeConfig, RecordingConfig, TelemetryConfig
 from virtual_rig.config import RigProcessConfig
 from virtual_rig.drive import DriveConfig
 from virtual_rig.plant import DisturbanceConfig, RigParams
@@ -68,6 +68,7 @@ class ExperimentConfig:
     safety: SafetyConfig = SafetyConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
+    recording: RecordingConfig = RecordingConfig()  # the raw bus traffic's file in the run folder
     protocol: ProtocolConfig = ProtocolConfig()    # CAN identifiers of protocol v1 (docs/protocol.md)
     drive: DriveConfig = DriveConfig()             # the virtual rig's servo drive (virtual_rig/drive.py)
     device: DeviceConfig = DeviceConfig()          # which device backends the controller talks to (drivers/device.py)

@@ -15,22 +15,11 @@ import time
 from pathlib import Path
 
 from controller.errors import HilError
-from drivers.bus import describe
+from drivers.bus import bus_argv, describe
 from hil.config import ExperimentConfig, to_toml
 from hil.offline.metrics import Metrics
 from hil.offline.figures import write_case_figures
 from hil.offline.report import read_csv, table_ii, timing_text
-
-
-def bus_argv(kw: dict) -> list[str]:
-    """Command-line bus options that open exactly the bus `kw` describes (so both processes agree)."""
-    argv = ["-i", str(kw["interface"]), "-c", str(kw["channel"])]
-    for k, v in kw.items():
-        if k == "bitrate":
-            argv += ["-b", str(v)]
-        elif k not in ("interface", "channel"):
-            argv += ["--bus-opt", f"{k}={v}"]
-    return argv
 
 
 class Child:

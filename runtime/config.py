@@ -1,5 +1,6 @@
 """Typed configuration of the process infrastructure (runtime/): the OS real-time set-up and
-telemetry over Zenoh. Part of the experiment's TOML ([realtime], [telemetry]); validated once."""
+telemetry over Zenoh, the recording. Part of the experiment's TOML ([realtime], [telemetry], [recording]);
+validated once."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -68,3 +69,23 @@ class TelemetryConfig:
 
     def key(self, *parts: str) -> str:
         return "/".join((self.key_prefix, self.rig_name, *parts))
+
+
+# what python-can's can.Logger writes, by file extension (can.io.logger.MESSAGE_WRITERS)
+LOG_FORMATS = (".log", ".asc", ".blf", ".csv", ".mf4", ".trc", ".txt", ".db")
+
+
+@dataclass(frozen=True)
+class RecordingConfig:
+    """The run folder's recording of the raw bus traffic."""
+    bus_log: str = "bus.log"     # file name in the run folder; its extension picks python-can's writer
+
+    def __post_init__(self) -> None:
+        name = self.bus_log
+        require(isinstance(name, str) and name and "/" not in name and not name.startswith("."),
+                "recording.bus_log", name, "must be a plain file name inside the run folder")
+        suffix = "." + name.rsplit(".", 1)[-1].lower() if "." in name else ""
+        if suffix == ".gz" and name.count(".") >= 2:
+            suffix = "." + name.rsplit(".", 2)[-2].lower()
+        require(suffix in LOG_FORMATS, "recording.bus_log", name,
+                f"its extension must be one python-can's can.Logger writes: {', '.join(LOG_FORMATS)} (optionally + .gz)")

@@ -1,5 +1,6 @@
-"""Recording a run: the raw bus traffic as a candump `.log` (python-can's Logger/LogReader/`can.player`
-read it), written off the control cycle.
+"""Recording a run: the raw bus traffic in any format python-can's can.Logger writes (candump `.log` by
+default; `.asc`, `.blf`, `.mf4`, `.trc`, `.csv` by the file's extension), which can.LogReader and
+`can.player` read back, written off the control cycle.
 
 `TappedBus` wraps the bus the drivers use and hands every frame sent or received to a
 `BoundedWorker`; the cycle never touches the disk.
@@ -17,19 +18,27 @@ from runtime.offcycle import BoundedWorker
 
 
 class BusLog:
-    """Writes frames to a candump .log file from its own thread, flushed after every batch (every
-    few ms), so a kill -9 leaves whole lines that can.LogReader reads to the end."""
+    """Writes frames from its own thread. The candump default is flushed after every batch (every few
+    ms), so a kill -9 leaves whole lines that can.LogReader reads to the end; text formats (.asc,
+    .trc, .csv) are flushed the same way; binary ones (.blf, .mf4) keep python-can's own buffering
+    and are complete once the run ends (docs/architecture.md)."""
 
     def __init__(self, path: Path, channel: str = "can0"):
         self.path = Path(path)
-        self._writer = can.CanutilsLogWriter(str(self.path), channel=channel)
+        if self.path.suffix.lower() == ".log":
+            self._writer = can.CanutilsLogWriter(str(self.path), channel=channel)
+        else:
+            self._writer = can.Logger(str(self.path))
+        self._file = getattr(self._writer, "file", None)
+        self._flush = self.path.suffix.lower() in (".log", ".asc", ".trc", ".csv", ".txt")
         self.worker = BoundedWorker("bus-log", self._writer.on_message_received, maxsize=200_000,
                                     batch=self._write)
 
     def _write(self, msgs: list) -> None:
         for m in msgs:
             self._writer.on_message_received(m)
-        self._writer.file.flush()
+        if self._flush and self._file is not None:
+            self._file.flush()
 
     def offer(self, msg: can.Message) -> None:
         self.worker.offer(msg)
@@ -39,6 +48,7 @@ class BusLog:
         self._writer.stop()
         st = self.worker.stats()
         st["frames_written"] = st.pop("handled")
+        st["file"] = self.path.name
         st["complete"] = drained and st["dropped"] == 0 and st["errors"] == 0
         return st
 

@@ -75,7 +75,7 @@ def udp_bus_args(request):
     port = next(_ports)
     counts = request.config._hil_bus_counts
     counts["udp_multicast"] = counts.get("udp_multicast", 0) + 1
-    return (["-i", "udp_multicast", "-c", "239.74.163.2", "--bus-opt", f"port={port}"],
+    return (["-i", "udp_multicast", "-c", "239.74.163.2", "--bus-kwargs", f"port={port}"],
             BusConfig("udp_multicast", "239.74.163.2", None, {"port": port}))
 
 

@@ -5,9 +5,8 @@ import json
 from pathlib import Path
 
 from controller.errors import ConfigError
-from drivers.bus import add_bus_options, bus_config_from_args, resolve
+from drivers.bus import add_bus_options, bus_argv, bus_config_from_args, resolve
 from hil.offline.bench import run_bench
-from hil.demo import bus_argv
 
 
 def add_subparser(sub) -> None:

@@ -68,5 +68,5 @@ def frames_text(result: dict) -> str:
     rej = {k: v for k, v in result["frames_rejected"].items() if v}
     return (f"frames: {result['frames_accepted']} accepted, {result['frames_lost']} lost, "
             f"rejected {sum(rej.values())}" + (f" {rej}" if rej else "") +
-            f", bus.log {result['bus_log']['frames_written']} frames"
+            f", {result['bus_log'].get('file', 'bus.log')} {result['bus_log']['frames_written']} frames"
             + ("" if result["bus_log"]["complete"] else f" (INCOMPLETE: {result['bus_log']})"))

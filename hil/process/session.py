@@ -159,7 +159,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         raise ConfigError(f"run folder {run_dir}: cannot write config.toml / run_info.json ({exc})") from None
     try:
         csvs = CsvStream(run_dir, COLUMNS, TIMING_COLUMNS)
-        log = BusLog(run_dir / "bus.log", channel=channel)
+        log = BusLog(run_dir / exp.recording.bus_log, channel=channel)
     except OSError as exc:
         raise ConfigError(f"run folder {run_dir}: cannot create the recording ({exc})") from None
     devices = open_devices(TappedBus(bus, log), exp, run.lockstep)

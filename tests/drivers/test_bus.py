@@ -58,3 +58,47 @@ def test_codec_over_a_real_bus(test_bus, bus_args):
         assert link.encoder.last.position_counts == 1019
     finally:
         other.shutdown()
+
+
+def hil_parser(command: str):
+    from hil.cli import build_parser
+    return build_parser(), command
+
+
+@pytest.mark.parametrize("command", ["rig", "control", "demo", "bench", "scan"])
+def test_every_bus_flag_python_cans_own_tools_take_works_on_hil(command):
+    import argparse
+    import can.cli
+    ref = argparse.ArgumentParser()
+    can.cli.add_bus_arguments(ref, filter_arg=True)       # what can.logger / can.player / can.viewer add
+    theirs = {s for a in ref._actions for s in a.option_strings if s not in ("-h", "--help")}
+    from hil.cli import build_parser
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+    ours = {s for a in sub._actions for s in a.option_strings}
+    assert theirs <= ours, theirs - ours
+
+
+def test_a_can_logger_command_line_means_the_same_bus_here_and_round_trips_to_a_child():
+    from hil.cli import build_parser
+    from drivers.bus import bus_argv, bus_config_from_args
+    argv = ["control", "-i", "virtual", "-c", "bench7", "-b", "500000", "--fd", "--data-bitrate", "2000000",
+            "--filter", "100:7FC", "200~7F0", "--bus-kwargs", "receive_own_messages=True", "preserve_timestamps=1"]
+    args = build_parser().parse_args(argv)
+    cfg = bus_config_from_args(args)
+    assert (cfg.interface, cfg.channel, cfg.bitrate) == ("virtual", "bench7", 500000)
+    assert cfg.options["fd"] is True and cfg.options["data_bitrate"] == 2_000_000
+    assert cfg.options["can_filters"][0] == {"can_id": 0x100, "can_mask": 0x7FC} and len(cfg.options["can_filters"]) == 2
+    assert cfg.options["receive_own_messages"] is True and cfg.options["preserve_timestamps"] == 1
+    kw = resolve(cfg)
+    again = resolve(bus_config_from_args(build_parser().parse_args(["control", *bus_argv(kw)])))
+    assert again == kw                                          # a child process opens exactly this bus
+    bus = open_bus(cfg)                                         # and python-can opens it
+    bus.shutdown()
+
+
+def test_the_old_bus_opt_spelling_still_works_with_a_deprecation_warning():
+    from hil.cli import build_parser
+    from drivers.bus import bus_config_from_args
+    warned = []
+    cfg = bus_config_from_args(build_parser().parse_args(["rig", "--bus-opt", "port=43200"]), warn=warned.append)
+    assert cfg.options["port"] == 43200 and "--bus-kwargs" in warned[0]

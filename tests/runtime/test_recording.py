@@ -127,3 +127,27 @@ def test_bus_log_on_disk_is_whole_lines_while_the_run_goes(tmp_path):
         assert len(list(can.LogReader(str(tmp_path / "bus.log")))) == 500
     finally:
         log.close()
+
+
+@pytest.mark.parametrize("name", ["bus.log", "bus.asc", "bus.blf", "bus.trc", "bus.log.gz"])
+def test_the_bus_log_is_written_in_the_format_its_extension_names_and_reads_back_whole(tmp_path, name):
+    log = BusLog(tmp_path / name, channel="can0")
+    sent = [can.Message(timestamp=1000.0 + k * 1e-3, arbitration_id=0x120 + k % 3, data=bytes([k % 256] * 8),
+                        is_extended_id=False) for k in range(500)]
+    for m in sent:
+        log.offer(m)
+    st = log.close()
+    assert st["complete"] and st["frames_written"] == 500 and st["file"] == name
+    back = list(can.LogReader(str(tmp_path / name)))
+    assert [(m.arbitration_id, bytes(m.data)) for m in back] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+
+
+def test_recording_format_is_validated_naming_the_setting(tmp_path):
+    from hil.config import load_config
+    p = tmp_path / "r.toml"
+    for bad in ("bus.pcap", "../bus.log", ""):
+        p.write_text(f'[recording]\nbus_log = "{bad}"\n')
+        with pytest.raises(ConfigError, match="recording.bus_log"):
+            load_config(p)
+    p.write_text('[recording]\nbus_log = "bus.blf"\n')
+    assert load_config(p).recording.bus_log == "bus.blf"

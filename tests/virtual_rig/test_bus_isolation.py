@@ -68,7 +68,7 @@ def lan_host():
 def test_a_lan_host_cannot_command_the_rig_on_the_default_bus(kind, lan_host, start_process, tmp_path, monkeypatch):
     monkeypatch.setenv("HIL_LOCALBUS_DIR", str(tmp_path / "bus"))
     port = 43113
-    bus = (["-i", "udp_multicast", "-c", "239.74.163.2", "--bus-opt", f"port={port}"] if kind == "udp_multicast"
+    bus = (["-i", "udp_multicast", "-c", "239.74.163.2", "--bus-kwargs", f"port={port}"] if kind == "udp_multicast"
            else [])                                        # crane_local: the default with no vcan0
     if kind == "crane_local" and os.path.exists("/sys/class/net/vcan0"):
         bus = ["-i", "crane_local"]
