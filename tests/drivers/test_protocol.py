@@ -145,3 +145,39 @@ def test_a_stop_is_accepted_whatever_its_counter_but_never_with_a_bad_crc():
     assert rx.stats.stops_out_of_turn == 2
     cid, enable = Codec().encode_drive_cmd(1.0, 1, 0)      # an ENABLE out of turn is still refused
     assert rx.decode(cid, enable).reason == Reason.OUT_OF_SEQUENCE
+
+
+def test_frames_built_with_cantools_and_the_helper_are_accepted_by_the_codec_and_by_the_rig():
+    from drivers.protocol_v1.cantools_helper import Sealer
+    from drivers.protocol_v1.codec import Codec, DriveCmd, EncoderFrame, PsdFrame, RigStatusFrame
+    sealer = Sealer(start=250)                      # and across the counter's wrap
+    rig = Codec(role="rig")                         # the virtual rig decodes DRIVE_CMD with this
+    ctl = Codec(role="controller")
+    msg = DBC.get_message_by_name("DRIVE_CMD")
+    for k in range(12):
+        data = sealer.encode(msg, {"current_cmd": 0.25 * k, "enable": 1, "fault_reset": 0, "quick_stop": 0,
+                                   "reserved": 0, "cycle": k})
+        f = rig.decode(msg.frame_id, data)
+        assert isinstance(f, DriveCmd), f
+        assert abs(f.current_cmd - 0.25 * k) < 1e-9 and f.cycle == k
+    for name, typ, sig in (("ENCODER", EncoderFrame, {"position": 123456, "drive_enabled": 1, "fault": 0,
+                                                      "watchdog_tripped": 0, "current_limited": 0, "travel_limit": 0,
+                                                      "echo": 7}),
+                           ("PSD_ANGLE", PsdFrame, {"sway_angle": 0.0123, "valid": 1, "out_of_range": 0, "reserved": 0}),
+                           ("RIG_STATUS", RigStatusFrame, {"state": 2, "fault_code": 0, "measured_current": 1.5,
+                                                           "rejected_frames": 0})):
+        m = DBC.get_message_by_name(name)
+        for _ in range(3):
+            assert isinstance(ctl.decode(m.frame_id, sealer.encode(m, sig)), typ), name
+    assert sum(rig.stats.rejected.values()) == sum(ctl.stats.rejected.values()) == 0
+    # without the helper a cantools frame is rejected: the CRC is the codec's whole point
+    bad = msg.encode({"current_cmd": 1.0, "enable": 1, "fault_reset": 0, "quick_stop": 0, "reserved": 0, "cycle": 0,
+                      "counter": 5, "crc": 0})
+    assert not isinstance(Codec(role="rig").decode(msg.frame_id, bad), DriveCmd)
+
+
+def test_the_dbc_states_cycle_times_and_describes_counter_and_crc():
+    for m in DBC.messages:
+        assert m.cycle_time in (1, 100), m.name
+        sigs = {s.name: s for s in m.signals}
+        assert "Rolling counter" in sigs["counter"].comment and "CRC-8/SAE-J1850" in sigs["crc"].comment
