@@ -5,6 +5,21 @@ from __future__ import annotations
 COLUMNS = ("time", "trolley_position", "trolley_position_cmd", "position_error", "trolley_velocity",
            "sway_angle", "sway_angle_cmd", "sliding", "disturbance_estimate", "accel_ref", "current_cmd")
 COL = {name: j for j, name in enumerate(COLUMNS)}     # readers index by name, never by number
+# unit and meaning of each column (docs/telemetry.md's table; MCAP schemas carry them)
+UNITS = {
+    "time": ("s", "experiment time = cycle x period"),
+    "trolley_position": ("m", "measured trolley position x (encoder via eq. 12)"),
+    "trolley_position_cmd": ("m", "commanded trolley position x_cmd (LSPB)"),
+    "position_error": ("m", "e_x = x - x_cmd"),
+    "trolley_velocity": ("m/s", "the controller's estimate of x_dot"),
+    "sway_angle": ("rad", "sway angle theta from the PSD camera"),
+    "sway_angle_cmd": ("rad", "sway reference theta_cmd"),
+    "sliding": ("-", "sliding function s_x (eq. 23; 0 for case 3)"),
+    "disturbance_estimate": ("N m", "DOB disturbance torque estimate T_dis^ (eq. 32), 0 without DOB"),
+    "accel_ref": ("m/s^2", "trolley acceleration reference after any filter"),
+    "current_cmd": ("A", "motor current command sent to the drive"),
+}
+assert tuple(UNITS) == COLUMNS
 
 
 def row_of(t: float, out, ref) -> tuple:

@@ -72,17 +72,21 @@ def figure_case(case: int, d: dict[str, np.ndarray], cfg, window: tuple[float, f
     return fig
 
 
-def figure_compare(runs: dict[int, dict[str, np.ndarray]], cfg, window: tuple[float, float],
-                   stops: dict[int, float | None] | None = None):
-    """Figs. 14-16: position error and sway of all cases (symmetric-log axes), then one current panel per case."""
+def _label(key) -> str:
+    return key if isinstance(key, str) else f"case {key}"
+
+
+def figure_compare(runs: dict, cfg, window: tuple[float, float], stops: dict | None = None):
+    """Figs. 14-16: position error and sway of all cases (symmetric-log axes), then one current panel per
+    case. Keys are case numbers, or labels (str) when comparing recorded runs."""
     plt = _plt()
     stops = stops or {}
     n = len(runs)
     fig, ax = plt.subplots(2 + n, 1, figsize=(8.5, 5 + 1.6 * n), sharex=True,
                            gridspec_kw={"height_ratios": [2.2, 2.2] + [1] * n})
     for case, d in runs.items():
-        ax[0].plot(d["time"], d["position_error"] * 1e3, lw=0.8, label=f"case {case}")
-        ax[1].plot(d["time"], np.degrees(d["sway_angle"]), lw=0.8, label=f"case {case}")
+        ax[0].plot(d["time"], d["position_error"] * 1e3, lw=0.8, label=_label(case))
+        ax[1].plot(d["time"], np.degrees(d["sway_angle"]), lw=0.8, label=_label(case))
     ax[0].set_yscale("symlog", linthresh=1.0)           # linear within +-1 mm, logarithmic beyond
     ax[0].set_ylabel("position error [mm]\n(symlog)")
     ax[1].set_yscale("symlog", linthresh=0.05)          # linear within the sway settling band
@@ -93,7 +97,7 @@ def figure_compare(runs: dict[int, dict[str, np.ndarray]], cfg, window: tuple[fl
         a.plot(d["time"], d["current_cmd"], lw=0.5)
         for s in (lim, -lim):
             a.axhline(s, color="0.4", ls=":", lw=0.8)
-        a.set_ylabel(f"case {case}\n[A]")
+        a.set_ylabel(f"{_label(case)}\n[A]")
         a.set_ylim(-1.1 * lim, 1.1 * lim)
     for i, a in enumerate(ax):
         case = list(runs)[i - 2] if i >= 2 else None
@@ -122,7 +126,7 @@ def figure_overlay(case: int, a: dict[str, np.ndarray], b: dict[str, np.ndarray]
     return fig
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     fig.savefig(path, dpi=90)
     _plt().close(fig)
     return path
@@ -134,13 +138,13 @@ def write_case_figures(out: Path, runs: dict[int, dict[str, np.ndarray]], cfg, w
     if not have_matplotlib():
         return []
     stops = stops or {}
-    paths = [_save(figure_case(c, d, cfg, window, stops.get(c)), out / f"fig_case{c}.png") for c, d in runs.items()]
+    paths = [save_figure(figure_case(c, d, cfg, window, stops.get(c)), out / f"fig_case{c}.png") for c, d in runs.items()]
     if len(runs) > 1:
-        paths.append(_save(figure_compare(runs, cfg, window, stops), out / "fig_compare.png"))
+        paths.append(save_figure(figure_compare(runs, cfg, window, stops), out / "fig_compare.png"))
     return paths
 
 
 def write_overlay(path: Path, case: int, a, b, labels, window, stop=None) -> Path | None:
     if not have_matplotlib():
         return None
-    return _save(figure_overlay(case, a, b, labels, window, stop), path)
+    return save_figure(figure_overlay(case, a, b, labels, window, stop), path)
