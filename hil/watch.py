@@ -108,3 +108,15 @@ def raw_line(key: str, payload=None, liveliness: str | None = None) -> str:
         rec["payload"] = payload
     return json.dumps(rec)
 
+
+
+def flat_lines(payload: dict) -> list[str]:
+    """One flat JSON object per control cycle of a `telemetry` message: {"timestamp": experiment time [s],
+    "cycle", and every column by name} (PlotJuggler's JSON streamers take it as it is)."""
+    cols = payload.get("columns") or []
+    out = []
+    for row in payload.get("rows") or []:
+        rec = dict(zip(cols, row))
+        rec["timestamp"] = rec.get("time")
+        out.append(json.dumps(rec))
+    return out

@@ -9,30 +9,68 @@ import time
 from controller.errors import ConfigError
 from runtime.config import TelemetryConfig
 from runtime.telemetry import zenoh_config
-from hil.watch import WatchState, raw_line
+from hil.watch import WatchState, flat_lines, raw_line
 
 DEFAULT_CONNECT = f"{TelemetryConfig.listen},{TelemetryConfig.rig_listen}"
 
 
-def add_subparser(sub) -> None:
-    p = sub.add_parser("watch", help="live view of a running rig's telemetry (Zenoh)")
+def add_zenoh_options(p) -> None:
+    """The subscriber side's Zenoh options (hil watch, hil foxglove)."""
     p.add_argument("--key", default=None, help="key expression (default <prefix>/<rig>/** , e.g. hil/crane1/**)")
     p.add_argument("--rig-name", default=TelemetryConfig.rig_name, help="rig name (default crane1)")
-    p.add_argument("--raw", action="store_true", help="one JSON line per message on stdout, for piping")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh's own JSON5 config (replaces the options below)")
     p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
     p.add_argument("--zenoh-connect", default=DEFAULT_CONNECT, metavar="ENDPOINTS",
                    help=f"where the processes listen (default {DEFAULT_CONNECT})")
     p.add_argument("--zenoh-listen", default="", metavar="ENDPOINTS", help="also listen here (processes may connect)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+
+
+def open_zenoh(args):
+    """(session, TelemetryConfig, key) from add_zenoh_options' arguments, with a clear error."""
+    import zenoh
+    cfg = TelemetryConfig(mode=args.zenoh_mode, connect=args.zenoh_connect, rig_name=args.rig_name,
+                          config_file=args.zenoh_config or "")
+    try:
+        session = zenoh.open(zenoh_config(cfg, args.zenoh_listen))
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(f"cannot open a Zenoh session ({exc}); check --zenoh-connect/--zenoh-config") from None
+    return session, cfg, args.key or cfg.key("**")
+
+
+def parse_udp(target: str) -> tuple[str, int]:
+    host, sep, port = target.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"--udp {target!r}: expected HOST:PORT, e.g. 127.0.0.1:9870")
+    return host, int(port)
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("watch", help="live view of a running rig's telemetry (Zenoh)")
+    p.add_argument("--raw", action="store_true", help="one JSON line per message on stdout, for piping")
+    p.add_argument("--flat", action="store_true",
+                   help="one flat JSON object per control cycle on stdout ({\"timestamp\", \"cycle\", columns...}), "
+                        "for PlotJuggler's streamers")
+    p.add_argument("--udp", metavar="HOST:PORT",
+                   help="with --flat: send each line as a UDP datagram there instead (PlotJuggler's UDP server, "
+                        "JSON protocol), e.g. 127.0.0.1:9870")
+    add_zenoh_options(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     import zenoh
-    cfg = TelemetryConfig(mode=args.zenoh_mode, connect=args.zenoh_connect, rig_name=args.rig_name,
-                          config_file=args.zenoh_config or "")
-    key = args.key or cfg.key("**")
+    if args.udp and not args.flat:
+        raise ConfigError("--udp needs --flat (it sends the flat per-cycle lines)")
+    udp = None
+    if args.udp:
+        import socket
+        host, port = parse_udp(args.udp)
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            print(f"warning: --udp {args.udp}: telemetry leaves this host", file=sys.stderr, flush=True)
+        udp = (socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM), (host, port))
     state = WatchState()
     lock = threading.Lock()
 
@@ -42,7 +80,15 @@ def run(args) -> int:
             payload = json.loads(s.payload.to_bytes())
         except ValueError:
             payload = {"undecodable": s.payload.to_bytes().hex()}
-        if args.raw:
+        if args.flat:
+            if k.endswith("/telemetry"):
+                with lock:      # Zenoh calls back from several threads: one whole line at a time
+                    for line in flat_lines(payload):
+                        if udp:
+                            udp[0].sendto(line.encode(), udp[1])
+                        else:
+                            print(line, flush=True)
+        elif args.raw:
             with lock:          # Zenoh calls back from several threads: one whole line at a time
                 print(raw_line(k, payload), flush=True)
         else:
@@ -51,6 +97,8 @@ def run(args) -> int:
 
     def on_live(s):
         k, alive = str(s.key_expr), s.kind == zenoh.SampleKind.PUT
+        if args.flat:
+            return
         if args.raw:
             with lock:
                 print(raw_line(k, liveliness="PUT" if alive else "DELETE"), flush=True)
@@ -58,15 +106,10 @@ def run(args) -> int:
             with lock:
                 state.on_liveliness(k, alive)
 
-    try:
-        session = zenoh.open(zenoh_config(cfg, args.zenoh_listen))
-    except ConfigError:
-        raise
-    except Exception as exc:
-        raise ConfigError(f"cannot open a Zenoh session ({exc}); check --zenoh-connect/--zenoh-config") from None
+    session, cfg, key = open_zenoh(args)
     sub = session.declare_subscriber(key, on_sample)
     live = session.liveliness().declare_subscriber(key, on_live, history=True)
-    if not args.raw:
+    if not (args.raw or args.flat):
         print(f"watching {key} via {args.zenoh_config or args.zenoh_connect} (Ctrl-C to stop)", flush=True)
     end = time.monotonic() + args.duration if args.duration else None
     tty = sys.stdout.isatty()
@@ -75,7 +118,7 @@ def run(args) -> int:
     try:
         while end is None or time.monotonic() < end:
             time.sleep(0.25)
-            if not args.raw and time.monotonic() >= next_query:
+            if not (args.raw or args.flat) and time.monotonic() >= next_query:
                 # ask the status queryables: a watcher that joins late learns the state at once
                 next_query = time.monotonic() + 2.0
                 try:
@@ -84,7 +127,7 @@ def run(args) -> int:
                             on_sample(reply.ok)
                 except Exception:      # a query that fails is retried at the next refresh
                     pass
-            if not args.raw:
+            if not (args.raw or args.flat):
                 with lock:
                     view = state.render()
                 if tty:
@@ -96,6 +139,6 @@ def run(args) -> int:
         sub.undeclare()
         live.undeclare()
         session.close()
-    if not args.raw and not tty:
+    if not (args.raw or args.flat) and not tty:
         print(state.render())
     return 0

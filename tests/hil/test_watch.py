@@ -76,3 +76,57 @@ def test_watch_raw_started_before_and_after_the_controller(start_process, host_b
     assert cycles_late[0] > 0 and cycles_late[-1] == 15000 and cycles_late == list(range(cycles_late[0], 15001))
     gone = [r for r in raw_records(after) if r["key"] == "hil/crane1/alive/control" and r.get("liveliness")]
     assert [r["liveliness"] for r in gone] == ["PUT", "DELETE"]
+
+
+def test_flat_lines_are_one_object_per_cycle_with_a_timestamp():
+    from hil.watch import flat_lines
+    lines = [json.loads(s) for s in flat_lines(msg(7, 3))]
+    assert [r["cycle"] for r in lines] == [7, 8, 9] and lines[1]["timestamp"] == lines[1]["time"] == 8e-3
+    assert lines[0]["current_cmd"] == 1.5 and set(COLS) <= set(lines[0])
+
+
+def test_watch_flat_over_udp_and_the_foxglove_bridge_carry_every_cycle(start_process, host_bus_args, tmp_path):
+    """A lockstep run's telemetry through `hil watch --flat --udp` (PlotJuggler's UDP/JSON server) and
+    `hil foxglove` (served on loopback; what it serves is also written to an MCAP file we read back)."""
+    import socket
+    mcap_reader = pytest.importorskip("mcap.reader")
+    pytest.importorskip("foxglove")
+    bus_args = host_bus_args
+    cp, rp, wsp = next(_ports), next(_ports), next(_ports)
+    connect = f"tcp/127.0.0.1:{cp},tcp/127.0.0.1:{rp}"
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    udp.settimeout(0.2)
+    flat = start_process("watch", "--flat", "--udp", f"127.0.0.1:{udp.getsockname()[1]}", "--zenoh-connect",
+                         connect, "--duration", "90")
+    fox = start_process("foxglove", "--port", str(wsp), "--zenoh-connect", connect, "--duration", "90",
+                        "--mcap", str(tmp_path / "served.mcap"))
+    fox.wait_line(lambda s: s.startswith("foxglove: serving"), timeout=30)
+    with socket.create_connection(("127.0.0.1", wsp), timeout=5):      # a WebSocket server, on loopback
+        pass
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[trajectory]\nduration = 6.0\n")
+    ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(tmp_path / "run"),
+                        "--config", str(cfg), "--zenoh-listen", f"tcp/127.0.0.1:{cp}")
+    time.sleep(2.0)                                   # both subscribers have joined before the run starts
+    rig = start_process("rig", *bus_args[0], "--lockstep", "--zenoh-listen", f"tcp/127.0.0.1:{rp}")
+    got = []
+    end = time.monotonic() + 300
+    while time.monotonic() < end and (not got or got[-1]["cycle"] < 6000):
+        try:
+            got.append(json.loads(udp.recv(65536)))
+        except socket.timeout:
+            if ctl.p.poll() is not None and got:
+                break
+    ctl.p.wait(timeout=300)
+    ctl.stop()
+    rig.stop()
+    time.sleep(1.0)
+    fox.stop()                                        # SIGTERM: writes the MCAP and says what it served
+    flat.stop()
+    assert ctl.p.returncode == 0, ctl.output
+    assert [r["cycle"] for r in got] == list(range(6001))
+    with open(tmp_path / "served.mcap", "rb") as f:
+        rows = [json.loads(m.data) for _, ch, m in mcap_reader.make_reader(f).iter_messages() if ch.topic == "/crane/row"]
+    assert [r["cycle"] for r in rows] == list(range(6001))
+    assert rows[100]["current_cmd"] == got[100]["current_cmd"]

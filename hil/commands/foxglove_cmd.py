@@ -1,0 +1,109 @@
+"""`hil foxglove`: the live Zenoh telemetry served as a Foxglove WebSocket (foxglove-sdk), loopback by default.
+
+Channels: /crane/row (one message per control cycle, JSON Schema with units), /crane/timing,
+/crane/event, /rig/state, and /<key> for anything else under the rig's key. Open Foxglove,
+"Open connection" > Foxglove WebSocket > ws://127.0.0.1:8765 (docs/telemetry.md).
+"""
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+
+from controller.errors import ConfigError
+from hil.commands.watch_cmd import add_zenoh_options, open_zenoh
+from runtime.row import UNITS
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("foxglove", help="serve the live telemetry to Foxglove (WebSocket, loopback by default)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this host only)")
+    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765)")
+    p.add_argument("--mcap", metavar="FILE", help="also record what is served to this MCAP file")
+    add_zenoh_options(p)
+    p.set_defaults(func=run)
+
+
+def row_schema() -> dict:
+    props = {"cycle": {"type": "integer", "description": "control cycle number"},
+             "saturated": {"type": "boolean", "description": "the command hit the current limit"}}
+    for k, (unit, meaning) in UNITS.items():
+        props[k] = {"type": "number", "unit": unit, "description": f"{meaning} [{unit}]"}
+    return {"title": "crane_hil.Row", "type": "object", "properties": props}
+
+
+class Bridge:
+    """Zenoh samples in, Foxglove channel messages out (one channel per kind of key)."""
+
+    def __init__(self, foxglove, prefix: str):
+        self.fg, self.prefix = foxglove, prefix.rstrip("/*")
+        self.row = foxglove.Channel("/crane/row", schema=row_schema())
+        self._channels: dict[str, object] = {}
+        self.counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def _channel(self, topic: str):
+        ch = self._channels.get(topic)
+        if ch is None:
+            ch = self._channels[topic] = self.fg.Channel(topic)       # schemaless JSON
+        return ch
+
+    def on_sample(self, key: str, payload: dict) -> None:
+        with self._lock:
+            sub = key[len(self.prefix):].lstrip("/") if key.startswith(self.prefix) else key
+            if sub == "telemetry":
+                cols = payload.get("columns") or []
+                for r in payload.get("rows") or []:
+                    self.row.log(dict(zip(cols, r)))
+                    self.counts["/crane/row"] = self.counts.get("/crane/row", 0) + 1
+                return
+            topic = {"timing": "/crane/timing", "events": "/crane/event", "rig/state": "/rig/state"}.get(sub, "/" + sub)
+            self._channel(topic).log(payload)
+            self.counts[topic] = self.counts.get(topic, 0) + 1
+
+
+def run(args) -> int:
+    try:
+        import foxglove
+    except ImportError:
+        raise ConfigError("hil foxglove needs foxglove-sdk: pip install 'crane-hil[foxglove]'") from None
+    if args.host not in LOOPBACK:
+        print(f"warning: --host {args.host}: the telemetry is served beyond this host, to anyone who can reach "
+              "that address (it carries no commands)", file=sys.stderr, flush=True)
+    session, cfg, key = open_zenoh(args)
+    bridge = Bridge(foxglove, cfg.key(""))
+    writer = foxglove.open_mcap(args.mcap, allow_overwrite=True) if args.mcap else None
+
+    def on_sample(s):
+        try:
+            payload = json.loads(s.payload.to_bytes())
+        except ValueError:
+            return
+        bridge.on_sample(str(s.key_expr), payload)
+
+    server = foxglove.start_server(name="crane-hil", host=args.host, port=args.port)
+    sub = session.declare_subscriber(key, on_sample)
+    print(f"foxglove: serving {key} on ws://{args.host}:{server.port} (Foxglove: Open connection > "
+          f"Foxglove WebSocket); Ctrl-C to stop", flush=True)
+    end = time.monotonic() + args.duration if args.duration else None
+    stop = threading.Event()
+    old = signal.signal(signal.SIGTERM, lambda *_: stop.set())      # SIGTERM ends it cleanly too (MCAP closed)
+    try:
+        while (end is None or time.monotonic() < end) and not stop.is_set():
+            stop.wait(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sub.undeclare()
+        session.close()
+        server.stop()
+        if writer is not None:
+            writer.close()
+        signal.signal(signal.SIGTERM, old)
+    print("foxglove: served " + (", ".join(f"{t} {n}" for t, n in sorted(bridge.counts.items())) or "nothing"),
+          flush=True)
+    return 0
