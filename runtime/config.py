@@ -79,8 +79,10 @@ LOG_FORMATS = (".log", ".asc", ".blf", ".csv", ".mf4", ".trc", ".txt", ".db")
 class RecordingConfig:
     """The run folder's recording of the raw bus traffic."""
     bus_log: str = "bus.log"     # file name in the run folder; its extension picks python-can's writer
+    mcap: bool = False           # also write run.mcap (hil export --mcap) when the run ends
 
     def __post_init__(self) -> None:
+        require(isinstance(self.mcap, bool), "recording.mcap", self.mcap, "must be true or false")
         name = self.bus_log
         require(isinstance(name, str) and name and "/" not in name and not name.startswith("."),
                 "recording.bus_log", name, "must be a plain file name inside the run folder")

@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 from controller.errors import ConfigError
 from drivers.bus import add_bus_options, bus_argv, bus_config_from_args, resolve
-from hil.offline.bench import run_bench
+from hil.offline.bench import run_bench, stages, summary_table
 
 
 def add_subparser(sub) -> None:
@@ -26,10 +27,52 @@ def run(args) -> int:
     if args.seconds < 6.0:
         raise ConfigError(f"--seconds {args.seconds}: must be >= 6 (the controller's run covers the travel phase)")
     kw = resolve(bus_config_from_args(args))
-    res = run_bench(bus_argv(kw), kw, args.seconds, rates, out=lambda s: print(s, flush=True))
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
+    progress = Progress(stages(args.seconds, rates))
+    try:
+        res = run_bench(bus_argv(kw), kw, args.seconds, rates, out=progress.stage)
+    finally:
+        progress.close()
     path.write_text(json.dumps(res, indent=2))
-    print(json.dumps(res, indent=2))
-    print(f"written to {path}")
+    print(summary_table(res))
+    print(f"all figures: {path}")
     return 0
+
+
+class Progress:
+    """One progress bar over the whole bench, in expected seconds, the current stage as its label.
+    tqdm: a small pure-Python package that draws a bar with an ETA on a terminal and falls back to
+    plain periodic lines in a log; rich would bring a whole console library for one bar. Without
+    tqdm installed, each stage is one printed line."""
+
+    def __init__(self, plan: list[tuple[str, float]]):
+        self.plan, self.i, self.t = dict(plan), 0, time.monotonic()
+        self._done = 0.0
+        self._current: str | None = None
+        try:
+            from tqdm import tqdm
+            self.bar = tqdm(total=round(sum(self.plan.values())), unit="s", desc="hil bench", dynamic_ncols=True,
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}")
+        except ImportError:
+            self.bar = None
+
+    def _finish_current(self) -> None:
+        if self._current is not None and self.bar is not None:
+            step = self.plan[self._current]
+            self.bar.update(round(self._done + step) - round(self._done))
+            self._done += step
+
+    def stage(self, name: str) -> None:
+        self._finish_current()
+        self._current = name
+        if self.bar is None:
+            print(f"{name} ...", flush=True)
+        else:
+            self.bar.set_description_str(name)
+
+    def close(self) -> None:
+        self._finish_current()
+        self._current = None
+        if self.bar is not None:
+            self.bar.close()

@@ -158,36 +158,52 @@ def cyclictest(rate_hz: float, seconds: float, priority: int) -> dict | None:
     return {"wake_jitter_us": _q(lat), "cycles": int(lat.size)}
 
 
+def stages(seconds: float, rates: list[float]) -> list[tuple[str, float]]:
+    """The bench's stages in order, with the time each is expected to take [s] (for the progress bar)."""
+    s = [("controller step cost per case", 5.0), ("lockstep 15 s experiment over the bus, 3 runs", 30.0),
+         ("ping-pong baseline", 5.0)]
+    for rate in rates:
+        s += [(f"{rate:g} Hz: stdlib baseline loop", seconds), (f"{rate:g} Hz: cyclictest", seconds),
+              (f"{rate:g} Hz: controller vs the real-time rig, telemetry on", seconds + 8),
+              (f"{rate:g} Hz: controller vs the real-time rig, telemetry off", seconds + 8)]
+    return s
+
+
 def run_bench(bus_argv: list[str], bus_kw: dict, seconds: float, rates: list[float], out=print) -> dict:
+    """`out(stage)` is called as each stage of `stages(seconds, rates)` starts."""
     exp = ExperimentConfig()
     res: dict = {"machine": {"cpus": len(__import__("os").sched_getaffinity(0)), "python": sys.version.split()[0]}}
-    out("controller step cost per case ...")
+    names = iter(name for name, _ in stages(seconds, rates))
+    out(next(names))
     res["step_cost_us"] = step_cost(exp)
     work = Path(tempfile.mkdtemp(prefix="hil-bench-"))
-    out("lockstep 15 s experiment over the bus ...")
+    out(next(names))
     lk = [_pair(bus_argv, "", True, work, f"lockstep{i}", 900) for i in range(3)]
     walls = [r["timing"]["wall_s"] for r in lk]
     res["lockstep"] = {"x_real_time_median": round(15.0 / statistics.median(walls), 2), "wall_s": walls,
                        "echo_latency_us": lk[0]["timing"]["latency_us"]}
-    out("ping-pong baseline ...")
+    out(next(names))
     res["ping_pong"] = ping_pong(bus_kw)
     res["latency_overhead_ratio"] = round(res["lockstep"]["echo_latency_us"]["median"]
                                           / res["ping_pong"]["rtt_us"]["median"], 2)
     res["jitter"] = {}
     for rate in rates:
-        out(f"{rate:g} Hz: stdlib baseline loop, cyclictest, controller against the real-time rig, {seconds:g} s each ...")
+        out(next(names))
         base = baseline_loop(rate, seconds, exp.realtime)
+        out(next(names))
         ct = cyclictest(rate, seconds, exp.realtime.sched_priority or 80)
         cfg = (f"control_rate_hz = {rate}\n[trajectory]\nduration = {max(seconds, 6.0)}\n"
                f"[encoder]\nrate_hz = {rate}\n[psd]\nrate_hz = {rate}\n[safety]\nsensor_timeout_periods = {20 * rate / 1000}\n")
         # telemetry on, with a live subscriber reading everything (hil watch --raw), then off
         watcher = subprocess.Popen([sys.executable, "-m", "hil.cli", "watch", "--raw", "--duration",
                                     str(seconds + 60)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        out(next(names))
         try:
             r = _pair(bus_argv, cfg, False, work, f"rt{int(rate)}", seconds + 120)
         finally:
             watcher.terminate()
             watcher.wait()
+        out(next(names))
         r_off = _pair(bus_argv, cfg + "[telemetry]\nenabled = false\n", False, work, f"rt{int(rate)}off",
                       seconds + 120)
         t, t_off = r["timing"], r_off["timing"]
@@ -208,3 +224,23 @@ def run_bench(bus_argv: list[str], bus_kw: dict, seconds: float, rates: list[flo
         res["jitter"][str(int(rate))] = entry
     shutil.rmtree(work, ignore_errors=True)
     return res
+
+
+def summary_table(res: dict) -> str:
+    """The figures that matter, as ratios against the same run's baselines, in a few lines."""
+    def q(d, k="p99"):
+        return "-" if not d or d.get(k) is None else f"{d[k]:.1f}"
+    lines = [f"machine: {res['machine']['cpus']} CPUs, Python {res['machine']['python']}",
+             "controller step cost [us, median]: " + "  ".join(f"case {c} {v['median']:.1f}" if isinstance(v, dict)
+                                                              else f"case {c} {v}" for c, v in res["step_cost_us"].items()),
+             f"lockstep: {res['lockstep']['x_real_time_median']}x real time; echo latency median "
+             f"{q(res['lockstep']['echo_latency_us'], 'median')} us = {res['latency_overhead_ratio']}x a python-can ping-pong",
+             "",
+             f"{'rate':>6} {'p99 jitter [us]':>16} {'vs stdlib loop':>15} {'vs cyclictest':>14} {'telemetry on/off':>17} "
+             f"{'overruns/1000':>14}  result"]
+    for rate, e in res["jitter"].items():
+        c = e["controller"]
+        lines.append(f"{rate:>5}Hz {q(c['wake_jitter_us']):>16} {str(e.get('p99_ratio_vs_stdlib_loop')):>15} "
+                     f"{str(e.get('p99_ratio_vs_cyclictest', '-')):>14} {str(e.get('p99_ratio_telemetry_on_vs_off')):>17} "
+                     f"{c['overruns_per_1000']:>14}  {c['result']}")
+    return "\n".join(lines)

@@ -144,6 +144,19 @@ def device_totals(dev: dict) -> dict:
     return {**out, "frames_rejected": rejected}
 
 
+def write_mcap(run_dir: Path) -> str:
+    """run.mcap from the finished recording ([recording] mcap = true): after the loop has stopped and the
+    drive is disabled, so it costs the control cycle nothing; a failure here loses nothing recorded."""
+    try:
+        from hil.offline.mcap_export import export_mcap
+        path, counts = export_mcap(run_dir)
+        return f"mcap: {path} ({sum(counts.values())} messages)"
+    except ImportError:
+        return "mcap: not written: pip install 'crane-hil[mcap]' (hil export RUN_DIR --mcap makes it later)"
+    except Exception as exc:          # the run is over and recorded: report, never fail it
+        return f"mcap: not written ({type(exc).__name__}: {exc}); hil export RUN_DIR --mcap makes it later"
+
+
 def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, run_dir: Path,
                 out=print, progress: bool = True, channel: str = "can0") -> int:
     """Run one experiment on `bus`; always writes `run_dir` (created by the caller, or here);
@@ -246,6 +259,8 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         print(f"error: could not write {run_dir / 'result.json'} ({exc}); the result was:\n{text}",
               file=sys.stderr, flush=True)
     out("control result " + json.dumps({k: result[k] for k in result if k not in ("events", "realtime")}))
+    if exp.recording.mcap:
+        out(write_mcap(run_dir))
     if proc.stop_signal:
         return 128 + int(signal.Signals[proc.stop_signal])   # the shell's convention: 130 SIGINT, 143 SIGTERM
     if reason.startswith("internal error"):

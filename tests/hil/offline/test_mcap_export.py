@@ -46,3 +46,12 @@ def test_every_cycle_and_every_frame_of_a_run_are_in_its_mcap_with_units(start_p
     assert abs(t_cmds[-1] - t_rows[-1]) < 5e9
     assert "[trajectory]" in meta["config"]["toml"] and json.loads(meta["run_info"]["versions"])["python-can"]
     assert json.loads(meta["result"]["complete"]) is True
+
+
+def test_recording_mcap_writes_it_when_the_run_ends(start_process, host_bus_args, tmp_path):
+    cfg = write(tmp_path, "c.toml", "[trajectory]\nduration = 6.0\n[recording]\nmcap = true\n")
+    ctl, _ = run_pair(start_process, [host_bus_args[0]], tmp_path, "r", config=cfg)
+    assert ctl.p.returncode == 0 and "mcap: " in ctl.output, ctl.output
+    with open(tmp_path / "r" / "run.mcap", "rb") as f:
+        n = sum(ch.topic == "/crane/row" for _, ch, _ in mcap_reader.make_reader(f).iter_messages())
+    assert n == 6001
