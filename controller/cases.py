@@ -1,5 +1,16 @@
-"""The paper's five control cases (Section IV) by number."""
+"""The control cases by number: the one place a case is defined (its controller, its title, the paper's
+published Table II row). Adding a case: its controller module, plus one `Case(...)` line below.
+
+The paper's five (Section IV):
+  1 sliding mode (eqs. 23-28)          2 the same with twice the switching gain
+  3 PD + Lyapunov anti-sway (Ishino)   4 sliding mode + DOB (eqs. 31-32)
+  5 filtered sliding mode + DOB (eq. 33)
+"""
 from __future__ import annotations
+
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Callable
 
 from controller.base import ControllerBase
 from controller.config import ControllerConfig
@@ -7,27 +18,42 @@ from controller.errors import ConfigError
 from controller.pd_lyapunov import PdLyapunovAntiSway
 from controller.smc import AntiSwaySMC
 
-CASES = {
-    1: "sliding mode",
-    2: "sliding mode, switching gain x2",
-    3: "PD + Lyapunov anti-sway",
-    4: "sliding mode + DOB",
-    5: "filtered sliding mode + DOB",
-}
+
+@dataclass(frozen=True)
+class Case:
+    number: int
+    title: str
+    build: Callable[[ControllerConfig], ControllerBase]
+    paper_table_ii: tuple[float, float, float] | None = None   # overshoot [m], SSE [m], sway p-p [deg]
+
+
+def _pd(cfg: ControllerConfig) -> ControllerBase:
+    c = PdLyapunovAntiSway(cfg)
+    c.name = "case3"
+    return c
+
+
+_ALL = (
+    Case(1, "sliding mode", lambda cfg: AntiSwaySMC(cfg, name="case1"), (0.7, 0.2, 1.7)),
+    Case(2, "sliding mode, switching gain x2", lambda cfg: AntiSwaySMC(cfg, eta_scale=2.0, name="case2"),
+         (-0.376, -0.005, 0.65)),
+    Case(3, "PD + Lyapunov anti-sway", _pd, (-0.022, -0.01, 0.5)),
+    Case(4, "sliding mode + DOB", lambda cfg: AntiSwaySMC(cfg, dob=True, name="case4"), (-0.019, -0.001, 0.001)),
+    Case(5, "filtered sliding mode + DOB", lambda cfg: AntiSwaySMC(cfg, dob=True, lpf=True, name="case5"),
+         (-0.02, 0.001, 0.002)),
+)
+CASES: MappingProxyType[int, Case] = MappingProxyType({c.number: c for c in _ALL})   # read-only
 
 
 def make_controller(case: int, cfg: ControllerConfig | None = None) -> ControllerBase:
-    cfg = cfg or ControllerConfig()
-    if case == 1:
-        return AntiSwaySMC(cfg, name="case1")
-    if case == 2:
-        return AntiSwaySMC(cfg, eta_scale=2.0, name="case2")
-    if case == 3:
-        c = PdLyapunovAntiSway(cfg)
-        c.name = "case3"
-        return c
-    if case == 4:
-        return AntiSwaySMC(cfg, dob=True, name="case4")
-    if case == 5:
-        return AntiSwaySMC(cfg, dob=True, lpf=True, name="case5")
-    raise ConfigError(f"case = {case!r}: unknown control case, choose one of {sorted(CASES)}")
+    try:
+        spec = CASES[case]
+    except (KeyError, TypeError):
+        raise ConfigError(f"case = {case!r}: unknown control case, choose one of {sorted(CASES)}") from None
+    return spec.build(cfg or ControllerConfig())
+
+
+def case_title(case: int) -> str:
+    """The case's title, or a plain label for a number this version does not know (an old recording)."""
+    spec = CASES.get(case)
+    return spec.title if spec else f"case {case} (not in this version)"

@@ -20,13 +20,19 @@ def config_from_args(args, extra: dict | None = None) -> ExperimentConfig:
     return load_config(args.config, over)
 
 
+def case_list() -> str:
+    """The defined cases for help texts, e.g. "1-5" (controller/cases.py)."""
+    n = sorted(CASES)
+    return f"{n[0]}-{n[-1]}" if n == list(range(n[0], n[-1] + 1)) else ",".join(map(str, n))
+
+
 def parse_cases(text: str) -> list[int]:
     if text == "all":
         return sorted(CASES)
     try:
         case = int(text)
     except ValueError:
-        raise ConfigError(f"case = {text!r}: expected a number 1-5 or 'all'") from None
+        raise ConfigError(f"case = {text!r}: expected one of {sorted(CASES)} or 'all'") from None
     if case not in CASES:
         raise ConfigError(f"case = {case}: unknown control case, choose one of {sorted(CASES)} or 'all'")
     return [case]

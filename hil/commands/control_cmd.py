@@ -6,7 +6,7 @@ from pathlib import Path
 from controller.errors import ConfigError
 
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
-from hil.commands.common import add_config_options, add_telemetry_options, config_from_args, parse_cases
+from hil.commands.common import case_list, add_config_options, add_telemetry_options, config_from_args, parse_cases
 from hil.process.control import ControlRunConfig
 from hil.process.session import default_run_dir, make_run_dir, run_control
 
@@ -16,7 +16,7 @@ def add_subparser(sub) -> None:
     add_bus_options(p)
     add_config_options(p)
     add_telemetry_options(p, "listen")
-    p.add_argument("--case", default="5", help="control case 1-5 (default 5)")
+    p.add_argument("--case", default="5", help=f"control case {case_list()} (default 5)")
     p.add_argument("--duration", type=float, metavar="S", help="experiment length [s] (default 15, the paper's)")
     p.add_argument("--rate", type=float, metavar="HZ", help="control rate [Hz] (default 1000)")
     p.add_argument("--lockstep", action="store_true",

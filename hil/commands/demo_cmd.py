@@ -5,7 +5,7 @@ import time
 from pathlib import Path
 
 from drivers.bus import add_bus_options, bus_config_from_args, open_bus, resolve
-from hil.commands.common import add_config_options, add_telemetry_options, config_from_args, parse_cases
+from hil.commands.common import case_list, add_config_options, add_telemetry_options, config_from_args, parse_cases
 from hil.demo import Demo
 
 # The virtual rig is a Python process on a desktop OS: a stall of a few ms (up to ~140 ms on a
@@ -21,7 +21,7 @@ def add_subparser(sub) -> None:
     add_bus_options(p)
     add_config_options(p)
     add_telemetry_options(p, "listen")
-    p.add_argument("--case", default="5", help="1-5 or all (default 5)")
+    p.add_argument("--case", default="5", help=f"{case_list()} or all (default 5)")
     p.add_argument("--out", default="runs", help="where the demo's run folder goes (default runs/)")
     p.set_defaults(func=run)
 

@@ -5,7 +5,7 @@ import sys
 import time
 from pathlib import Path
 
-from hil.commands.common import add_config_options, config_from_args, parse_cases
+from hil.commands.common import case_list, add_config_options, config_from_args, parse_cases
 from hil.offline.figures import have_matplotlib, write_case_figures
 from hil.offline.report import table_ii, write_csv
 from hil.offline.simulate import run_offline
@@ -13,7 +13,7 @@ from hil.offline.simulate import run_offline
 
 def add_subparser(sub) -> None:
     p = sub.add_parser("simulate", help="run the paper's cases offline (controller + plant, no bus)")
-    p.add_argument("--case", default="all", help="1-5 or all (default: all)")
+    p.add_argument("--case", default="all", help=f"{case_list()} or all (default: all)")
     p.add_argument("--out", default="runs/simulate", help="folder for the CSV time series and figures")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--findings", action="store_true",

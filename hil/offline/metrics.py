@@ -13,16 +13,11 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
+from controller.cases import CASES
 from controller.errors import require
 
-# Table II of the paper: (maximum overshoot [m], steady-state error [m], swing peak-to-peak [deg]).
-PAPER_TABLE_II = {
-    1: (0.7, 0.2, 1.7),
-    2: (-0.376, -0.005, 0.65),
-    3: (-0.022, -0.01, 0.5),
-    4: (-0.019, -0.001, 0.001),
-    5: (-0.02, 0.001, 0.002),
-}
+# Table II of the paper, from the case registry: (maximum overshoot [m], steady-state error [m], swing p-p [deg]).
+PAPER_TABLE_II = {n: c.paper_table_ii for n, c in CASES.items() if c.paper_table_ii is not None}
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.cases import CASES
+from controller.cases import case_title
 from hil.offline.metrics import PAPER_TABLE_II, Metrics
 
 
@@ -21,7 +21,7 @@ def table_ii(rows: dict[int, Metrics]) -> str:
     for case, m in rows.items():
         po, ps, pp = PAPER_TABLE_II.get(case, (math.nan,) * 3)
         settle = "never" if math.isnan(m.sway_settling_time) else f"{m.sway_settling_time:.2f}"
-        lines.append(f"{case} {CASES[case]:<32} {m.max_overshoot:>9.4f} {po:>10.3f} {m.steady_state_error:>9.5f}"
+        lines.append(f"{case} {case_title(case)[:32]:<32} {m.max_overshoot:>9.4f} {po:>10.3f} {m.steady_state_error:>9.5f}"
                      f" {ps:>10.3f} {m.sway_peak_to_peak:>9.4f} {pp:>10.3f} {m.current_total_variation:>16.1f}"
                      f" {settle:>10} {m.saturation_share:>8.1%}")
         notes += [f"  case {case}: {n}" for n in m.notes]
