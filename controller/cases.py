@@ -5,6 +5,7 @@ The paper's five (Section IV):
   1 sliding mode (eqs. 23-28)          2 the same with twice the switching gain
   3 PD + Lyapunov anti-sway (Ishino)   4 sliding mode + DOB (eqs. 31-32)
   5 filtered sliding mode + DOB (eq. 33)
+Beyond it: 6 super-twisting (second-order) sliding mode + DOB (controller/super_twisting.py).
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from controller.config import ControllerConfig
 from controller.errors import ConfigError
 from controller.pd_lyapunov import PdLyapunovAntiSway
 from controller.smc import AntiSwaySMC
+from controller.super_twisting import SuperTwistingSMC
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,10 @@ _ALL = (
     Case(4, "sliding mode + DOB", lambda cfg: AntiSwaySMC(cfg, dob=True, name="case4"), (-0.019, -0.001, 0.001)),
     Case(5, "filtered sliding mode + DOB", lambda cfg: AntiSwaySMC(cfg, dob=True, lpf=True, name="case5"),
          (-0.02, 0.001, 0.002)),
+    Case(6, "super-twisting SMC + DOB", lambda cfg: SuperTwistingSMC(cfg)),
 )
 CASES: MappingProxyType[int, Case] = MappingProxyType({c.number: c for c in _ALL})   # read-only
+PAPER_CASES = tuple(c.number for c in _ALL if c.paper_table_ii is not None)           # the paper's five
 
 
 def make_controller(case: int, cfg: ControllerConfig | None = None) -> ControllerBase:

@@ -78,10 +78,22 @@ class PdGains:
 
 
 @dataclass(frozen=True)
+class SuperTwistingGains:
+    """Case 6: super-twisting (second-order) sliding mode on the paper's surface; docs/controllers.md."""
+
+    k1: float = 8.0     # sqrt term gain [m^0.5/s^1.5]
+    k2: float = 60.0    # integral-of-sign gain [m/s^3]
+
+    def __post_init__(self) -> None:
+        _positive(self, "k1", "k2")
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     nominal: NominalParams = NominalParams()
     smc: SmcGains = SmcGains()
     pd: PdGains = PdGains()
+    sta: SuperTwistingGains = SuperTwistingGains()
     current_limit: float = 30.0           # saturation of the current command [A]
     sway_rate_cutoff_hz: float = 50.0     # low-pass of the differentiated sway angle [Hz]
 

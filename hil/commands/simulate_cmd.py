@@ -5,6 +5,7 @@ import sys
 import time
 from pathlib import Path
 
+from controller.cases import PAPER_CASES
 from hil.commands.common import case_list, add_config_options, config_from_args, parse_cases
 from hil.offline.figures import have_matplotlib, write_case_figures
 from hil.offline.report import table_ii, write_csv
@@ -53,8 +54,8 @@ def print_findings(cfg, cases, results, data, with_robustness: bool) -> None:
 def run(args) -> int:
     cfg = config_from_args(args)
     cases = parse_cases(args.case)
-    if args.findings and tuple(cases) != (1, 2, 3, 4, 5):
-        print("error: --findings compares all five cases: use --case all", file=sys.stderr)
+    if args.findings and not set(PAPER_CASES) <= set(cases):
+        print("error: --findings compares the paper's five cases: use --case all", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -71,7 +72,7 @@ def run(args) -> int:
     print(f"Table II, scenario '{cfg.scenario}' (sim) next to the paper's published values (paper):")
     print(table_ii(results))
     if args.findings:
-        print_findings(cfg, cases, results, data, args.robustness)
+        print_findings(cfg, PAPER_CASES, results, data, args.robustness)
     window = next(iter(results.values())).arrival_window
     pngs = [] if args.no_plots else write_case_figures(out, data, cfg, window)
     print(f"\ntime series: {out}/case*.csv" + (f"; figures (Figs. 8-16): {out}/fig_*.png" if pngs else

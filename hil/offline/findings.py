@@ -22,9 +22,6 @@ import numpy as np
 
 from hil.offline.metrics import Metrics
 
-ALL_CASES = (1, 2, 3, 4, 5)
-
-
 @dataclass(frozen=True)
 class CaseFigures:
     """What the findings compare, for one case."""

@@ -19,10 +19,10 @@ def table_ii(rows: dict[int, Metrics]) -> str:
     lines = [head, f"{'':<34} {'sim':>9} {'paper':>10} {'sim':>9} {'paper':>10} {'sim':>9} {'paper':>10}", "-" * len(head)]
     notes = []
     for case, m in rows.items():
-        po, ps, pp = PAPER_TABLE_II.get(case, (math.nan,) * 3)
+        po, ps, pp = (f"{v:>10.3f}" for v in PAPER_TABLE_II[case]) if case in PAPER_TABLE_II else (f"{'-':>10}",) * 3
         settle = "never" if math.isnan(m.sway_settling_time) else f"{m.sway_settling_time:.2f}"
-        lines.append(f"{case} {case_title(case)[:32]:<32} {m.max_overshoot:>9.4f} {po:>10.3f} {m.steady_state_error:>9.5f}"
-                     f" {ps:>10.3f} {m.sway_peak_to_peak:>9.4f} {pp:>10.3f} {m.current_total_variation:>16.1f}"
+        lines.append(f"{case} {case_title(case)[:32]:<32} {m.max_overshoot:>9.4f} {po} {m.steady_state_error:>9.5f}"
+                     f" {ps} {m.sway_peak_to_peak:>9.4f} {pp} {m.current_total_variation:>16.1f}"
                      f" {settle:>10} {m.saturation_share:>8.1%}")
         notes += [f"  case {case}: {n}" for n in m.notes]
     a, b = next(iter(rows.values())).arrival_window if rows else (math.nan, math.nan)

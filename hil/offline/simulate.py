@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.base import Measurement
-from controller.cases import make_controller
+from controller.cases import PAPER_CASES, make_controller
 from controller.trajectory import Trajectory
 from drivers.device import measurement_model
 from hil.config import ExperimentConfig
@@ -60,7 +60,7 @@ def metrics_of(cfg: ExperimentConfig, data: dict[str, np.ndarray]) -> Metrics:
                            tr.t0, tr.t_travel, cfg.controller.current_limit, cfg.metrics)
 
 
-def figures_of(cfg: ExperimentConfig, cases=(1, 2, 3, 4, 5)) -> dict:
+def figures_of(cfg: ExperimentConfig, cases=PAPER_CASES) -> dict:
     """The five cases run offline, as the figures the Section IV findings compare (hil/offline/findings.py)."""
     from hil.offline.findings import CaseFigures
     tr = cfg.trajectory

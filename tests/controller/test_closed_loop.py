@@ -36,7 +36,7 @@ def hold_still(case: int, cfg: ControllerConfig, sway_deg: float = 5.0, seconds:
     return swing_energy(plant) / e0
 
 
-@pytest.mark.parametrize("case", [1, 3, 4, 5])
+@pytest.mark.parametrize("case", [1, 3, 4, 5, 6])
 def test_the_anti_sway_term_takes_the_swing_energy_out(case):
     # the rig has no sway damping: only the controller can remove the energy of a 5 deg swing
     cfg = ControllerConfig()
@@ -72,3 +72,13 @@ def test_on_the_nominal_rig_the_load_follows_the_model_following_sway_reference(
     assert np.degrees(np.abs(d["sway_angle_cmd"][travel])).max() > 2.5     # a reference worth following
     assert dev < 1.0
     assert np.abs(d["position_error"][travel]).max() < 0.005
+
+
+def test_super_twisting_tracks_like_case_5_with_a_continuous_current():
+    # case 6 (second-order sliding mode + DOB): the disturbance the paper's case 1 fails on is rejected,
+    # and the current does not switch at the control rate as case 4's does
+    cfg = load_config()
+    m4, m5, m6 = (run_offline(cfg, c).metrics for c in (4, 5, 6))
+    assert abs(m6.steady_state_error) < 0.001 and abs(m6.max_overshoot) < 2 * abs(m5.max_overshoot)
+    assert m6.current_total_variation < 0.2 * m4.current_total_variation
+    assert m6.saturation_share < 0.01 < m4.saturation_share

@@ -74,8 +74,8 @@ def test_anti_sway_term_damps_the_pendulum():
 
 
 def test_unknown_case_and_bad_gain_are_refused():
-    with pytest.raises(ConfigError, match="case = 6"):
-        make_controller(6)
+    with pytest.raises(ConfigError, match="case = 99"):
+        make_controller(99)
     with pytest.raises(ConfigError, match="eta_x"):
         SmcGains(eta_x=-1.0)
 

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from controller.cases import PAPER_CASES
 from hil.config import load_config
 from hil.offline.findings import CaseFigures, evaluate
 from hil.offline.simulate import run_offline
@@ -10,7 +11,7 @@ from hil.offline.simulate import run_offline
 @pytest.fixture(scope="module")
 def runs():
     cfg = load_config()
-    return {c: run_offline(cfg, c) for c in range(1, 6)}
+    return {c: run_offline(cfg, c) for c in PAPER_CASES}
 
 
 def test_case1_fails_with_a_large_steady_state_error(runs):
