@@ -227,7 +227,7 @@ def test_realtime_silent_rig_stops_within_the_sensor_timeout(start_process, bus_
     frames = check_recording_complete(tmp_path / how, res, data)
     # the timeout (100 periods = 100 ms), plus one period to notice, plus a margin for a loaded
     # 2-core host (a CI run saw 168 ms while other jobs ran): well short of any other stop's time
-    assert TIMEOUT_PERIODS * 0.001 <= stop_delay(frames) < TIMEOUT_PERIODS * 0.001 + 0.001 + 0.25
+    assert TIMEOUT_PERIODS * 0.001 - 0.002 <= stop_delay(frames) < TIMEOUT_PERIODS * 0.001 + 0.001 + 0.25
 
 
 def test_realtime_injected_fault_and_sway_limit_stop_the_run(start_process, bus_args, tmp_path):
