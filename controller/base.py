@@ -47,6 +47,7 @@ class ControllerBase:
         self.reset()
 
     def reset(self) -> None:
+        self.inertia = self.cfg.nominal.inertia   # M~ of eq. (22) [kg m^2]; case 7 adapts it
         self._first = True
         self._x_prev = 0.0
         self._q_prev = 0.0
@@ -77,7 +78,7 @@ class ControllerBase:
     def current_for(self, accel_ref: float, jac: float, t_dis_hat: float) -> tuple[float, bool]:
         """Eq. (16)-(22): theta_ref'' = x_ref'' / J; I = (M~ theta_ref'' + T^) / (G_r K_t~), saturated."""
         n = self.cfg.nominal
-        i = (n.inertia * accel_ref / jac + t_dis_hat) / n.torque_per_amp
+        i = (self.inertia * accel_ref / jac + t_dis_hat) / n.torque_per_amp
         lim = self.cfg.current_limit
         if i > lim:
             return lim, True

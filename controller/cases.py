@@ -5,7 +5,8 @@ The paper's five (Section IV):
   1 sliding mode (eqs. 23-28)          2 the same with twice the switching gain
   3 PD + Lyapunov anti-sway (Ishino)   4 sliding mode + DOB (eqs. 31-32)
   5 filtered sliding mode + DOB (eq. 33)
-Beyond it: 6 super-twisting (second-order) sliding mode + DOB (controller/super_twisting.py).
+Beyond it: 6 super-twisting (second-order) sliding mode + DOB (controller/super_twisting.py),
+7 case 5 with the DOB's inertia adapted on line (controller/adaptive_dob.py).
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Callable
 
+from controller.adaptive_dob import AdaptiveDobSMC
 from controller.base import ControllerBase
 from controller.config import ControllerConfig
 from controller.errors import ConfigError
@@ -44,6 +46,7 @@ _ALL = (
     Case(5, "filtered sliding mode + DOB", lambda cfg: AntiSwaySMC(cfg, dob=True, lpf=True, name="case5"),
          (-0.02, 0.001, 0.002)),
     Case(6, "super-twisting SMC + DOB", lambda cfg: SuperTwistingSMC(cfg)),
+    Case(7, "filtered SMC + adaptive DOB", lambda cfg: AdaptiveDobSMC(cfg)),
 )
 CASES: MappingProxyType[int, Case] = MappingProxyType({c.number: c for c in _ALL})   # read-only
 PAPER_CASES = tuple(c.number for c in _ALL if c.paper_table_ii is not None)           # the paper's five

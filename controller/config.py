@@ -89,11 +89,29 @@ class SuperTwistingGains:
 
 
 @dataclass(frozen=True)
+class AdaptiveDobGains:
+    """Case 7: the DOB's nominal inertia adapted on line; docs/controllers.md."""
+
+    gamma: float = 10.0              # adaptation gain [1/(N m s)]: M^' = gamma r theta_ref''
+    sigma: float = 0.05              # leakage towards the nominal inertia [1/s] (sigma-modification)
+    slow_cutoff_hz: float = 0.2      # what the DOB estimate keeps below this is the slow drag, not inertia [Hz]
+    min_ratio: float = 0.4           # projection: M^ within [min_ratio, max_ratio] x M~
+    max_ratio: float = 2.5
+
+    def __post_init__(self) -> None:
+        _positive(self, "gamma", "slow_cutoff_hz", "min_ratio", "max_ratio")
+        _non_negative(self, "sigma")
+        require(self.min_ratio < 1.0 < self.max_ratio, "adob.min_ratio/max_ratio", (self.min_ratio, self.max_ratio),
+                "must bracket 1 (the nominal inertia)")
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     nominal: NominalParams = NominalParams()
     smc: SmcGains = SmcGains()
     pd: PdGains = PdGains()
     sta: SuperTwistingGains = SuperTwistingGains()
+    adob: AdaptiveDobGains = AdaptiveDobGains()
     current_limit: float = 30.0           # saturation of the current command [A]
     sway_rate_cutoff_hz: float = 50.0     # low-pass of the differentiated sway angle [Hz]
 

@@ -31,6 +31,9 @@ class AntiSwaySMC(ControllerBase):
         if self.lpf:
             self.lpf.reset()
 
+    def _adapt(self, crank_accel_ref: float, t_hat: float, dt: float) -> None:
+        """After each period's command: nothing here (case 7 adapts its inertia)."""
+
     def _law(self, m: Measurement, ref: Reference, dt: float) -> ControlOutput:
         g = self.cfg.smc
         q, jac, x, xd, qd, th, thd = self._estimate(m, dt)
@@ -44,4 +47,5 @@ class AntiSwaySMC(ControllerBase):
             acc = self.lpf.step(acc, s, dt)                                     # (33)
         t_hat = self.dob.update(self.last_current, qd, dt) if self.dob is not None else 0.0  # (32)
         i, sat = self.current_for(acc, jac, t_hat)                             # (16)-(22)
+        self._adapt(acc / jac, t_hat, dt)
         return ControlOutput(i, x, xd, th, thd, e, eth, s, acc, t_hat, sat)

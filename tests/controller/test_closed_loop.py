@@ -36,7 +36,7 @@ def hold_still(case: int, cfg: ControllerConfig, sway_deg: float = 5.0, seconds:
     return swing_energy(plant) / e0
 
 
-@pytest.mark.parametrize("case", [1, 3, 4, 5, 6])
+@pytest.mark.parametrize("case", [1, 3, 4, 5, 6, 7])
 def test_the_anti_sway_term_takes_the_swing_energy_out(case):
     # the rig has no sway damping: only the controller can remove the energy of a 5 deg swing
     cfg = ControllerConfig()
@@ -82,3 +82,37 @@ def test_super_twisting_tracks_like_case_5_with_a_continuous_current():
     assert abs(m6.steady_state_error) < 0.001 and abs(m6.max_overshoot) < 2 * abs(m5.max_overshoot)
     assert m6.current_total_variation < 0.2 * m4.current_total_variation
     assert m6.saturation_share < 0.01 < m4.saturation_share
+
+
+def adapted_inertia(rig_overrides: dict) -> float:
+    """Case 7 through the LSPB move on a rig with other true parameters: its M^ after the move."""
+    from controller.trajectory import Trajectory
+    cfg = load_config(None, {"scenario": "nominal", "rig": rig_overrides})
+    plant, ctrl = CranePlant(cfg.rig, cfg.disturbances), make_controller(7, cfg.controller)
+    traj = Trajectory(cfg.trajectory, cfg.controller.nominal)
+    for k in range(int(6.0 / DT)):
+        out = ctrl.step(Measurement(plant.state.q, plant.state.theta), traj.sample(k * DT), DT)
+        plant.step(out.current_cmd, DT)
+    return ctrl.inertia
+
+
+def test_the_adaptive_dob_learns_the_inertia_in_the_direction_the_rig_differs():
+    # On the nominal rig (no drag or breakaway starting with the move, which the law would also
+    # attribute to inertia: docs/controllers.md): a weaker motor (K_t -30 %) needs more current per
+    # acceleration, the same as a larger inertia in the nominal model's units; a stronger one less.
+    m0 = ControllerConfig().nominal.inertia
+    weak, same, strong = (adapted_inertia({"torque_constant": 0.0412 * f}) for f in (0.7, 1.0, 1.3))
+    assert weak > same > strong
+    assert weak / strong > 1.2          # part of the way to the motors' 1.86 in one 6 s move (measured 1.37)
+    assert 0.4 * m0 < strong and weak < 2.5 * m0                   # learnt, not held at its projection
+
+
+def test_the_adaptive_dob_tracks_the_move_better_than_case_5_without_chattering():
+    cfg = load_config()
+    runs = {c: run_offline(cfg, c) for c in (4, 5, 7)}
+    t = runs[5].data["time"]
+    travel = (t >= 1.0) & (t <= 5.4)
+    rms = {c: float(np.sqrt(np.mean(r.data["position_error"][travel] ** 2))) for c, r in runs.items()}
+    assert rms[7] < 0.5 * rms[5]                                     # measured 0.8 vs 4.2 mm
+    assert runs[7].metrics.current_total_variation < 0.05 * runs[4].metrics.current_total_variation
+    assert abs(runs[7].metrics.steady_state_error) < 0.001

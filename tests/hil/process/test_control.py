@@ -365,12 +365,13 @@ def test_controller_memory_stays_flat_over_a_long_run(start_process, bus_args, t
     assert late - early < 2048, (early, late)
 
 
-def test_lockstep_case6_super_twisting_is_the_offline_run_bit_for_bit(start_process, host_bus_args, tmp_path):
+@pytest.mark.parametrize("case", [6, 7])
+def test_lockstep_cases_beyond_the_paper_are_the_offline_run_bit_for_bit(start_process, host_bus_args, tmp_path, case):
     """A case added through the registry alone runs over the bus like the paper's."""
     cfg = write(tmp_path, "c.toml", "[trajectory]\nduration = 6.0\n")
-    ctl, _ = run_pair(start_process, [host_bus_args[0]], tmp_path, "c6", case=6, config=cfg)
+    ctl, _ = run_pair(start_process, [host_bus_args[0]], tmp_path, "c", case=case, config=cfg)
     assert ctl.p.returncode == 0, ctl.output
-    res, data = load_run(tmp_path / "c6")
-    off = run_offline(load_config(cfg), 6)
+    res, data = load_run(tmp_path / "c")
+    off = run_offline(load_config(cfg), case)
     for col in ("trolley_position", "sway_angle", "current_cmd"):
         assert np.array_equal(data[col], off.data[col]), col
