@@ -165,6 +165,7 @@ class RigProcess:
 
     # -- loops ---------------------------------------------------------------
     def run(self) -> dict:
+        self.camera.prime(self.plant.state.theta)
         self.camera.update(0.0, self.plant.state.theta)
         self._periodic(time.monotonic())
         rt = None if self.run_cfg.lockstep else apply_realtime(self.exp.realtime)

@@ -18,21 +18,31 @@ from __future__ import annotations
 
 from controller.errors import ConfigError
 
+_PAPER = {
+    "rig": {
+        "trolley_mass": 3.5,
+        "trolley_damping": 3.0,
+        "coulomb_friction": 6.0,
+        "static_friction": 10.0,
+        "stribeck_velocity": 0.03,
+        "friction_velocity": 0.002,
+    },
+    "disturbances": {
+        "actuator_torque": 0.85,
+        "actuator_torque_start": 1.0,
+    },
+}
+
 SCENARIOS: dict[str, dict[str, dict]] = {
     "nominal": {},
-    "paper": {
-        "rig": {
-            "trolley_mass": 3.5,
-            "trolley_damping": 3.0,
-            "coulomb_friction": 6.0,
-            "static_friction": 10.0,
-            "stribeck_velocity": 0.03,
-            "friction_velocity": 0.002,
-        },
-        "disturbances": {
-            "actuator_torque": 0.85,
-            "actuator_torque_start": 1.0,
-        },
+    "paper": _PAPER,
+    # `paper` made harder (issue 12): +50 % load, the rail's friction doubled, a 2 N gust on the load
+    # in the arrival phase, 3 ms of camera latency
+    "strong-disturbance": {
+        "rig": {**_PAPER["rig"], "load_mass": 1.5, "coulomb_friction": 9.0, "static_friction": 15.0},
+        "disturbances": {**_PAPER["disturbances"], "wind": "gust", "wind_force": 2.0, "wind_start": 7.0,
+                         "wind_duration": 1.0},
+        "psd": {"latency_s": 0.003},
     },
 }
 

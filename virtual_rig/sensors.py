@@ -75,6 +75,14 @@ class PsdCamera:
         self._pending: deque[PsdSample] = deque()
         self.latest: PsdSample | None = None
 
+    def prime(self, sway_angle: float) -> None:
+        """Before t = 0 the camera has been watching the load at rest: with a latency, the frame the
+        controller sees first is one of that (else there would be none until t = latency)."""
+        cfg = self.cfg
+        out = abs(sway_angle) > cfg.range_rad
+        urad = round(math.floor(sway_angle / cfg.resolution + 0.5) * cfg.resolution * 1e6)
+        self.latest = PsdSample(0 if out else urad, not out, out, -cfg.latency_s)
+
     def update(self, t: float, sway_angle: float) -> PsdSample | None:
         """Call with the true angle at time t; returns a sample that became available now, else None."""
         cfg = self.cfg

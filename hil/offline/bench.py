@@ -42,6 +42,7 @@ def step_cost(exp: ExperimentConfig) -> dict:
     out = {}
     for case in sorted(CASES):
         plant, camera = CranePlant(exp.rig, exp.disturbances), PsdCamera(exp.psd)
+        camera.prime(plant.state.theta)
         traj, ctrl = Trajectory(exp.trajectory, exp.controller.nominal), make_controller(case, exp.controller)
         dt, st, cost = exp.dt, plant.state, []
         crank = measurement_model(exp)["crank_angle"]

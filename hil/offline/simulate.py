@@ -34,6 +34,7 @@ class RunResult:
 def run_offline(cfg: ExperimentConfig, case: int) -> RunResult:
     plant = CranePlant(cfg.rig, cfg.disturbances)
     camera = PsdCamera(cfg.psd)
+    camera.prime(plant.state.theta)
     traj = Trajectory(cfg.trajectory, cfg.controller.nominal)
     ctrl = make_controller(case, cfg.controller)
     dt, n = cfg.dt, cfg.n_steps

@@ -46,3 +46,20 @@ def test_bad_sensor_config():
         EncoderConfig(counts_per_rev=0)
     with pytest.raises(ConfigError, match="latency"):
         PsdConfig(latency_s=-0.1)
+
+
+def test_a_camera_with_latency_shows_the_load_at_rest_until_its_first_frame_arrives():
+    cam = PsdCamera(PsdConfig(rate_hz=1000.0, latency_s=0.003))
+    cam.prime(0.01)
+    assert cam.latest.angle_urad == 10_000 and cam.latest.valid       # seen before t = 0
+    for k in range(3):
+        assert cam.update(k * 1e-3, 0.02) is None                    # the first capture is still in flight
+    assert cam.latest.angle_urad == 10_000
+    assert cam.update(0.003, 0.02).angle_urad == 20_000              # 3 ms later it arrives
+
+
+def test_offline_and_lockstep_runs_with_camera_latency_do_not_need_a_frame_at_t0():
+    from hil.config import load_config
+    from hil.offline.simulate import run_offline
+    m = run_offline(load_config(None, {"psd": {"latency_s": 0.003}, "trajectory": {"duration": 6.0}}), 5).metrics
+    assert abs(m.max_overshoot) < 0.05

@@ -375,3 +375,13 @@ def test_lockstep_cases_beyond_the_paper_are_the_offline_run_bit_for_bit(start_p
     off = run_offline(load_config(cfg), case)
     for col in ("trolley_position", "sway_angle", "current_cmd"):
         assert np.array_equal(data[col], off.data[col]), col
+
+
+def test_lockstep_with_camera_latency_is_the_offline_run_bit_for_bit(start_process, host_bus_args, tmp_path):
+    cfg = write(tmp_path, "c.toml", "[trajectory]\nduration = 6.0\n[psd]\nlatency_s = 0.003\n")
+    ctl, _ = run_pair(start_process, [host_bus_args[0]], tmp_path, "lat", config=cfg)
+    assert ctl.p.returncode == 0, ctl.output
+    res, data = load_run(tmp_path / "lat")
+    off = run_offline(load_config(cfg), 5)
+    for col in ("trolley_position", "sway_angle", "current_cmd"):
+        assert np.array_equal(data[col], off.data[col]), col
