@@ -6,9 +6,10 @@ so an offline run and a run over the bus see bit-identical measurements.
 from __future__ import annotations
 
 import math
-import random
 from collections import deque
 from dataclasses import dataclass
+
+import numpy as np
 
 from controller.errors import require
 from drivers.device import rad_per_count
@@ -70,7 +71,9 @@ class PsdCamera:
         self.reset()
 
     def reset(self) -> None:
-        self._rng = random.Random(self.cfg.seed)
+        # numpy's generator: one standard normal per capture, so a batch of scenarios
+        # (hil/offline/batch.py) draws exactly the same noise from the same seed
+        self._rng = np.random.default_rng(self.cfg.seed)
         self._frame = 0                 # index of the next capture
         self._pending: deque[PsdSample] = deque()
         self.latest: PsdSample | None = None
@@ -88,7 +91,7 @@ class PsdCamera:
         cfg = self.cfg
         period = 1.0 / cfg.rate_hz
         while self._frame * period <= t + 1e-9:   # a capture is due
-            a = sway_angle + (self._rng.gauss(0.0, cfg.noise_std) if cfg.noise_std > 0 else 0.0)
+            a = sway_angle + (float(self._rng.standard_normal()) * cfg.noise_std if cfg.noise_std > 0 else 0.0)
             out = abs(a) > cfg.range_rad
             steps = math.floor(a / cfg.resolution + 0.5)
             urad = round(steps * cfg.resolution * 1e6)

@@ -1,0 +1,300 @@
+"""The offline simulator for many scenarios at once: numpy arrays across scenarios, one control case.
+
+The same sequence per period as hil/offline/simulate.py (camera -> measurement -> controller ->
+whole-mA current -> plant), the same operations in the same order on float64 arrays, so each
+scenario's run equals `run_offline` of its configuration to rounding (tests/hil/offline/test_batch.py
+proves it to 1e-9 on every case). What varies across scenarios is the rig's true parameters,
+disturbances, encoder resolution and the camera's latency and noise; the controller, its gains, the
+trajectory and the rates are shared (they are what a sweep evaluates).
+
+Supported (else ConfigError): protocol v1 measurements, the smooth friction model, wind none / step /
+gust, the camera at the control rate. The scalar code in controller/ and virtual_rig/ stays the
+reference (and what the real-time loop runs); this is its vectorised twin.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.config import ControllerConfig
+from controller.errors import ConfigError
+from controller.trajectory import Trajectory
+from drivers.device import rad_per_count
+
+
+# math's exp and tanh element by element: numpy's own differ from them in the last bit, and a bit
+# can flip an encoder count or a micro-radian; sin, cos and sqrt agree exactly (checked by the tests)
+_exp_u = np.frompyfunc(math.exp, 1, 1)
+_tanh_u = np.frompyfunc(math.tanh, 1, 1)
+
+
+def _exp(x: np.ndarray) -> np.ndarray:
+    return _exp_u(x).astype(float)
+
+
+def _tanh(x: np.ndarray) -> np.ndarray:
+    return _tanh_u(x).astype(float)
+
+
+@dataclass
+class BatchResult:
+    time: np.ndarray                 # (n_steps + 1,) [s]
+    position_error: np.ndarray       # (n_steps + 1, n_scenarios) [m]
+    sway_angle: np.ndarray           # measured [rad]
+    current_cmd: np.ndarray          # [A]
+
+
+def _arr(cfgs, get) -> np.ndarray:
+    return np.array([float(get(c)) for c in cfgs])
+
+
+def _check(cfgs) -> None:
+    c0 = cfgs[0]
+    for c in cfgs:
+        if c.device.drive != "protocol_v1" or c.device.sway_sensor != "protocol_v1" or c.device.sync.enabled:
+            raise ConfigError("the batch simulator models protocol v1 measurements only ([device] = protocol_v1)")
+        if c.rig.friction_model != "smooth":
+            raise ConfigError("the batch simulator supports rig.friction_model = 'smooth' only")
+        if c.disturbances.wind not in ("none", "step", "gust"):
+            raise ConfigError("the batch simulator supports wind = none, step or gust (not noise)")
+        if c.psd.rate_hz != c.control_rate_hz:
+            raise ConfigError("the batch simulator needs psd.rate_hz = control_rate_hz")
+        if (c.controller != c0.controller or c.trajectory != c0.trajectory or c.control_rate_hz != c0.control_rate_hz
+                or c.rig.physics_dt != c0.rig.physics_dt or (c.rig.l1, c.rig.l2) != (c0.rig.l1, c0.rig.l2)
+                or c.rig.gear_ratio != c0.rig.gear_ratio or c.rig.motor_inertia != c0.rig.motor_inertia
+                or c.encoder.gear_ratio != c0.encoder.gear_ratio):
+            raise ConfigError("a batch shares the controller, trajectory, rates, linkage, gear and motor inertia")
+
+
+class _Plant:
+    """virtual_rig/plant.py's CranePlant (smooth friction), vectorised across scenarios."""
+
+    def __init__(self, cfgs):
+        r0 = cfgs[0].rig
+        lk = r0.linkage
+        self.q_min, self.q_max = lk.crank_angle(r0.travel_min), lk.crank_angle(r0.travel_max)
+        n = r0.gear_ratio
+        g = _arr(cfgs, lambda c: c.rig.gravity)
+        m = _arr(cfgs, lambda c: c.rig.load_mass)
+        self.k = (r0.l1, r0.l1 ** 2, r0.l2 ** 2, m, _arr(cfgs, lambda c: c.rig.rope_length), n,
+                  _arr(cfgs, lambda c: c.rig.trolley_mass) + m, r0.motor_inertia * n * n,
+                  _arr(cfgs, lambda c: c.rig.torque_constant), n * n * _arr(cfgs, lambda c: c.rig.motor_damping),
+                  _arr(cfgs, lambda c: c.rig.trolley_damping), _arr(cfgs, lambda c: c.rig.coulomb_friction),
+                  _arr(cfgs, lambda c: c.rig.friction_velocity), _arr(cfgs, lambda c: c.rig.sway_damping), m * g)
+        self.stribeck = np.maximum(0.0, _arr(cfgs, lambda c: c.rig.static_friction)
+                                   - _arr(cfgs, lambda c: c.rig.coulomb_friction))
+        self.v_s = _arr(cfgs, lambda c: c.rig.stribeck_velocity)
+        self.any_stribeck = bool(np.any(self.stribeck > 0))
+        d = [c.disturbances for c in cfgs]
+        self.t_dis, self.t_dis_start = _arr(d, lambda x: x.actuator_torque), _arr(d, lambda x: x.actuator_torque_start)
+        self.wind_kind = np.array([{"none": 0, "step": 1, "gust": 2}[x.wind] for x in d])
+        self.w_force, self.w_start = _arr(d, lambda x: x.wind_force), _arr(d, lambda x: x.wind_start)
+        self.w_dur = _arr(d, lambda x: x.wind_duration)
+        self.physics_dt = r0.physics_dt
+        ns = len(cfgs)
+        self.q = np.array([c.rig.linkage.crank_angle(c.rig.initial_position) for c in cfgs])
+        self.qd = np.zeros(ns)
+        self.th = _arr(cfgs, lambda c: c.rig.initial_sway)
+        self.thd = np.zeros(ns)
+        self.t = 0.0
+
+    def _wind(self, t: float) -> np.ndarray:
+        u = (t - self.w_start) / self.w_dur
+        gust = np.where(u < 1.0, 0.5 * self.w_force * (1.0 - np.cos(2.0 * math.pi * u)), 0.0)
+        w = np.where(self.wind_kind == 1, self.w_force, np.where(self.wind_kind == 2, gust, 0.0))
+        return np.where((self.wind_kind == 0) | (t < self.w_start), 0.0, w)
+
+    def _accel(self, q, qd, th, thd, current, t_dis, f_wind):
+        l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self.k
+        c, s = np.cos(q), np.sin(q)
+        r2 = l2sq - l1sq * c * c
+        r = np.sqrt(r2)
+        J = l1 * c + l1sq * s * c / r                                      # eq. 13 (corrected)
+        Jq = -l1 * s + l1sq * ((c * c - s * s) / r - l1sq * s * s * c * c / (r2 * r))
+        cth, sth = np.cos(th), np.sin(th)
+        xd = J * qd
+        if self.any_stribeck:
+            v = xd / self.v_s
+            fc = fc + self.stribeck * _exp(-v * v)
+        f_trolley = -dvx * xd - fc * _tanh(xd / veps)
+        q_force = N * (kt * current - t_dis) - nnd * qd + J * (f_trolley + f_wind)
+        m11 = jeq + mt * J * J
+        m12 = m * l * cth * J
+        m22 = m * l * l
+        rhs1 = q_force - mt * J * Jq * qd * qd + m * l * sth * J * thd * thd
+        rhs2 = l * cth * f_wind - csw * thd - m * l * cth * Jq * qd * qd - mg * l * sth
+        det = m11 * m22 - m12 * m12
+        return (rhs1 * m22 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det
+
+    def step(self, current: np.ndarray, dt: float) -> None:
+        n = max(1, int(math.ceil(dt / self.physics_dt - 1e-9)))
+        h = dt / n
+        q, qd, th, thd, t = self.q, self.qd, self.th, self.thd, self.t
+        acc = self._accel
+        for _ in range(n):
+            td = np.where(t >= self.t_dis_start, self.t_dis, 0.0)
+            fw = self._wind(t)
+            a1, b1 = acc(q, qd, th, thd, current, td, fw)
+            h2 = 0.5 * h
+            a2, b2 = acc(q + h2 * qd, qd + h2 * a1, th + h2 * thd, thd + h2 * b1, current, td, fw)
+            a3, b3 = acc(q + h2 * (qd + h2 * a1), qd + h2 * a2, th + h2 * (thd + h2 * b1), thd + h2 * b2,
+                         current, td, fw)
+            a4, b4 = acc(q + h * (qd + h2 * a2), qd + h * a3, th + h * (thd + h2 * b2), thd + h * b3,
+                         current, td, fw)
+            q = q + h * (qd + h * (a1 + a2 + a3) / 6.0)
+            qd = qd + h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
+            th = th + h * (thd + h * (b1 + b2 + b3) / 6.0)
+            thd = thd + h * (b1 + 2.0 * b2 + 2.0 * b3 + b4) / 6.0
+            t += h
+            out = (q < self.q_min) | (q > self.q_max)
+            if out.any():                                  # inelastic end stop
+                qc = np.minimum(np.maximum(q, self.q_min), self.q_max)
+                stop = out & (((qc == self.q_min) & (qd < 0)) | ((qc == self.q_max) & (qd > 0)))
+                q = np.where(out, qc, q)
+                qd = np.where(stop, 0.0, qd)
+        self.q, self.qd, self.th, self.thd, self.t = q, qd, th, thd, t
+
+
+class _Camera:
+    """virtual_rig/sensors.py's PsdCamera at the control rate, vectorised: latency in whole periods."""
+
+    def __init__(self, cfgs, theta0: np.ndarray, n_steps: int, dt: float):
+        p = [c.psd for c in cfgs]
+        self.res = _arr(p, lambda x: x.resolution)
+        self.range = _arr(p, lambda x: x.range_rad)
+        self.noise = _arr(p, lambda x: x.noise_std)
+        # a capture at j*dt is delivered at the first k with j*dt + latency <= k*dt + 1e-9
+        self.delay = np.array([max(0, math.ceil((x.latency_s - 1e-9) / dt - 1e-9)) for x in p], dtype=int)
+        self.z = np.zeros((n_steps + 1, len(cfgs)))       # each scenario's camera noise, drawn as PsdCamera does
+        for i, x in enumerate(p):
+            if x.noise_std > 0:
+                self.z[:, i] = np.random.default_rng(x.seed).standard_normal(n_steps + 1)
+        self.captured = np.zeros((n_steps + 1, len(cfgs)))
+        self.primed = self._quantise(theta0)
+
+    def _quantise(self, a: np.ndarray) -> np.ndarray:
+        out = np.abs(a) > self.range
+        urad = np.round(np.floor(a / self.res + 0.5) * self.res * 1e6)
+        return np.where(out, 0.0, urad)
+
+    def update(self, k: int, theta: np.ndarray) -> np.ndarray:
+        """The angle [urad] the controller sees at step k."""
+        a = theta + np.where(self.noise > 0, self.z[k] * self.noise, 0.0)
+        self.captured[k] = self._quantise(a)
+        j = k - self.delay
+        cols = np.arange(len(j))
+        return np.where(j >= 0, self.captured[np.maximum(j, 0), cols], self.primed)
+
+
+class _Controller:
+    """controller/ (base estimator, SMC family, DOB, LPF, super-twisting, adaptive DOB, PD), vectorised."""
+
+    def __init__(self, case: int, cfg: ControllerConfig, ns: int):
+        self.case, self.cfg = case, cfg
+        n = cfg.nominal
+        self.l1, self.l2 = n.l1, n.l2
+        self.eta = cfg.smc.eta_x * (2.0 if case == 2 else 1.0)
+        self.dob = case in (4, 5, 6, 7)
+        self.lpf = case in (5, 7)
+        self.inertia = np.full(ns, n.inertia)
+        self.first = True
+        self.x_prev = self.q_prev = self.th_prev = None
+        self.th_rate = np.zeros(ns)
+        self.rate_alpha = None
+        self.last_current = np.zeros(ns)
+        self.integral = np.zeros(ns)
+        self.y = np.zeros(ns)                 # LPF state (eq. 33)
+        self.z = None                         # DOB low-pass state
+        self.u_prev = np.zeros(ns)
+        self.v = np.zeros(ns)                 # super-twisting integral
+        self.t_slow = np.zeros(ns)            # adaptive DOB: slow part of T^
+        self.a_dob = None
+
+    def step(self, q: np.ndarray, th: np.ndarray, ref, dt: float):
+        cfg, n = self.cfg, self.cfg.nominal
+        c, s_ = np.cos(q), np.sin(q)
+        r = np.sqrt(self.l2 * self.l2 - self.l1 * self.l1 * c * c)
+        x, jac = r + self.l1 * s_, self.l1 * c + self.l1 * self.l1 * s_ * c / r
+        if self.first:
+            self.first = False
+            self.x_prev, self.q_prev, self.th_prev = x, q, th
+        xd = (x - self.x_prev) / dt
+        qd = (q - self.q_prev) / dt
+        if self.rate_alpha is None:
+            self.rate_alpha = 1.0 - math.exp(-2.0 * math.pi * cfg.sway_rate_cutoff_hz * dt)
+        self.th_rate = self.th_rate + self.rate_alpha * ((th - self.th_prev) / dt - self.th_rate)
+        self.x_prev, self.q_prev, self.th_prev = x, q, th
+        e = x - ref.position
+        ed = xd - ref.velocity
+        eth = th - ref.sway
+        t_hat = 0.0
+        if self.case == 3:
+            g = cfg.pd
+            v_as = g.k_theta * (np.sin(th) - math.sin(ref.sway))
+            acc = ref.acceleration - g.k_p * e - g.k_d * (ed - v_as)
+        else:
+            g = cfg.smc
+            self.integral = self.integral + e * dt
+            s = g.c_x * e + ed + g.k_i * self.integral - g.c_theta * eth            # (23)
+            if self.case == 6:
+                st = cfg.sta
+                sgn = np.sign(s)
+                acc = ref.acceleration - st.k1 * np.sqrt(np.abs(s)) * sgn + self.v - g.k_x * s
+                self.v = self.v - st.k2 * sgn * dt
+            else:
+                acc = ref.acceleration - self.eta * s / (np.abs(s) + g.delta) - g.k_x * s  # (27), (28)
+                if self.lpf:
+                    self.y = self.y + (1.0 - _exp(-(g.k_f * np.abs(s)) * dt)) * (acc - self.y)   # (33)
+                    acc = self.y
+            if self.dob:                                                             # (32)
+                gm_M_qd = g.g_m * self.inertia * qd
+                if self.z is None:
+                    self.z = gm_M_qd
+                else:
+                    if self.a_dob is None:
+                        self.a_dob = math.exp(-g.g_m * dt)
+                    self.z = self.a_dob * self.z + (1.0 - self.a_dob) * self.u_prev
+                self.u_prev = n.torque_per_amp * self.last_current + gm_M_qd
+                t_hat = self.z - gm_M_qd
+        i = (self.inertia * acc / jac + t_hat) / n.torque_per_amp                  # (16)-(22)
+        lim = cfg.current_limit
+        i = np.where(i > lim, lim, np.where(i < -lim, -lim, i))
+        if self.case == 7:
+            ga, m0 = cfg.adob, n.inertia
+            a_slow = 1.0 - math.exp(-2.0 * math.pi * ga.slow_cutoff_hz * dt)
+            self.t_slow = self.t_slow + a_slow * (t_hat - self.t_slow)
+            rr = t_hat - self.t_slow
+            m = self.inertia + dt * (ga.gamma * rr * (acc / jac) - ga.sigma * (self.inertia - m0))
+            self.inertia = np.minimum(np.maximum(m, ga.min_ratio * m0), ga.max_ratio * m0)
+        self.last_current = i
+        return e, i
+
+
+def run_batch(cfgs: list, case: int, progress=None) -> BatchResult:
+    """Each configuration's run of `case`, together; `progress(k, n)` now and then."""
+    if not cfgs:
+        raise ConfigError("a batch needs at least one scenario")
+    _check(cfgs)
+    c0 = cfgs[0]
+    dt, n = c0.dt, c0.n_steps
+    ns = len(cfgs)
+    plant = _Plant(cfgs)
+    cam = _Camera(cfgs, plant.th, n, dt)
+    ctrl = _Controller(case, c0.controller, ns)
+    traj = Trajectory(c0.trajectory, c0.controller.nominal)
+    rpc = np.array([rad_per_count(c.encoder.counts_per_rev, c.encoder.gear_ratio) for c in cfgs])
+    E, TH, I = (np.empty((n + 1, ns)) for _ in range(3))
+    for k in range(n + 1):
+        t = k * dt
+        th_m = cam.update(k, plant.th) * 1e-6
+        q_m = np.floor(plant.q / rpc + 0.5) * rpc                    # whole counts (ENCODER bytes 0-3)
+        e, i = ctrl.step(q_m, th_m, traj.sample(t), dt)
+        E[k], TH[k], I[k] = e, th_m, i
+        if k < n:
+            mA = np.round(i * 1000.0)                                # whole mA (DRIVE_CMD bytes 0-1)
+            plant.step(np.clip(mA, -32768, 32767) * 0.001, dt)
+        if progress is not None and k % 500 == 0:
+            progress(k, n)
+    return BatchResult(np.arange(n + 1) * dt, E, TH, I)

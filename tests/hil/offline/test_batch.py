@@ -1,0 +1,29 @@
+"""The batch simulator (numpy across scenarios) against the scalar offline simulator: to 1e-9, every case."""
+import numpy as np
+import pytest
+
+from controller.cases import CASES
+from hil.config import load_config
+from hil.offline.batch import run_batch
+from hil.offline.simulate import run_offline
+
+SCENARIOS = [
+    {},
+    {"rig": {"trolley_mass": 3.9, "load_mass": 1.3, "rope_length": 0.6, "torque_constant": 0.038},
+     "psd": {"latency_s": 0.004, "noise_std": 2e-4, "seed": 7}},
+    {"rig": {"coulomb_friction": 7.5, "static_friction": 12.0, "stribeck_velocity": 0.02},
+     "disturbances": {"actuator_torque": 0.7, "wind": "gust", "wind_force": 1.5, "wind_start": 2.0, "wind_duration": 0.8},
+     "encoder": {"counts_per_rev": 4096}},
+    {"scenario": "nominal", "disturbances": {"wind": "step", "wind_force": 0.5, "wind_start": 4.0}},
+]
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_each_scenario_of_a_batch_is_its_scalar_offline_run(case):
+    cfgs = [load_config(None, {**s, "trajectory": {"duration": 8.0}}) for s in SCENARIOS]
+    b = run_batch(cfgs, case)
+    for i, cfg in enumerate(cfgs):
+        d = run_offline(cfg, case).data
+        for col, got in (("position_error", b.position_error), ("sway_angle", b.sway_angle),
+                         ("current_cmd", b.current_cmd)):
+            assert np.max(np.abs(got[:, i] - d[col])) < 1e-9, (case, i, col, np.max(np.abs(got[:, i] - d[col])))
