@@ -7,10 +7,10 @@ import sys
 from controller.errors import HilError
 from hil.provenance import version
 from hil.commands import (bench_cmd, config_cmd, control_cmd, demo_cmd, export_cmd, foxglove_cmd, report_cmd, rig_cmd,
-                          scan_cmd, simulate_cmd, watch_cmd)
+                          scan_cmd, simulate_cmd, sweep_cmd, watch_cmd)
 
-COMMANDS = (demo_cmd, simulate_cmd, rig_cmd, control_cmd, scan_cmd, report_cmd, export_cmd, watch_cmd, foxglove_cmd,
-            bench_cmd, config_cmd)
+COMMANDS = (demo_cmd, simulate_cmd, sweep_cmd, rig_cmd, control_cmd, scan_cmd, report_cmd, export_cmd, watch_cmd,
+            foxglove_cmd, bench_cmd, config_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,6 +17,7 @@ from controller.linkage import Linkage
 from drivers.device_config import DeviceConfig
 from drivers.protocol_v1.codec import ProtocolConfig
 from hil.offline.metrics import MetricsConfig
+from hil.offline.sweep import SweepConfig
 from runtime.config import RealtimeConfig, RecordingConfig, TelemetryConfig
 from virtual_rig.config import RigProcessConfig
 from virtual_rig.drive import DriveConfig
@@ -73,6 +74,7 @@ class ExperimentConfig:
     drive: DriveConfig = DriveConfig()             # the virtual rig's servo drive (virtual_rig/drive.py)
     device: DeviceConfig = DeviceConfig()          # which device backends the controller talks to (drivers/device.py)
     metrics: MetricsConfig = MetricsConfig()       # how Table II is measured (hil/offline/metrics.py)
+    sweep: SweepConfig = SweepConfig()             # robustness sweeps (hil sweep, hil/offline/sweep.py)
 
     def __post_init__(self) -> None:
         require(100.0 <= self.control_rate_hz <= 10000.0, "control_rate_hz", self.control_rate_hz,

@@ -1,0 +1,54 @@
+"""`hil sweep`: scenarios drawn reproducibly, the batch's figures are each scenario's own offline run,
+and the worst scenarios replay from their TOML."""
+import csv
+from dataclasses import replace
+
+import pytest
+
+from controller.errors import ConfigError
+from hil.config import load_config
+from hil.offline.simulate import run_offline
+from hil.offline.sweep import run_sweep, scenario, write_outputs
+
+
+def short(n=6, batch=4):
+    exp = load_config(None, {"trajectory": {"duration": 8.0}})
+    return replace(exp, sweep=replace(exp.sweep, n=n, batch=batch, seed=3))
+
+
+def test_scenario_i_is_the_same_whatever_n_and_stays_in_its_ranges():
+    exp = short()
+    a, pa = scenario(exp, 4)
+    b, pb = scenario(replace(exp, sweep=replace(exp.sweep, n=1000)), 4)
+    assert replace(a, sweep=b.sweep) == b and pa == pb        # only the sweep settings themselves differ
+    sw, rig = exp.sweep, exp.rig
+    for i in range(50):
+        _, p = scenario(exp, i)
+        assert abs(p["trolley_mass"] / rig.trolley_mass - 1) <= sw.trolley_mass_rel
+        assert abs(p["drag_torque"] / exp.disturbances.actuator_torque - 1) <= sw.drag_torque_rel
+        assert 0 <= p["psd_latency_s"] <= sw.psd_latency_max_s + 5e-4 and p["encoder_counts"] in (4096, 8192, 16384)
+
+
+def test_every_scenarios_figures_are_its_own_offline_run_and_the_worst_replay_from_their_toml(tmp_path):
+    exp = short()
+    r = run_sweep(exp, 5)                                  # two batches (4 + 2)
+    assert len(r.metrics) == 6
+    for p, m in zip(r.params, r.metrics):
+        off = run_offline(scenario(exp, p["scenario"])[0], 5).metrics
+        for k in ("max_overshoot", "steady_state_error", "sway_peak_to_peak", "current_total_variation"):
+            assert getattr(m, k) == pytest.approx(getattr(off, k), rel=1e-9, abs=1e-12), (p["scenario"], k)
+    paths = write_outputs(tmp_path, r, exp, worst=2)
+    rows = list(csv.DictReader(open(paths[0])))
+    assert [int(x["scenario"]) for x in rows] == list(range(6))
+    worst = [p for p in paths if p.name.startswith("worst_")]
+    j = int(worst[0].stem.split("scenario")[1])
+    replay = run_offline(load_config(worst[0]), 5).metrics
+    assert replay.sway_peak_to_peak == pytest.approx(r.metrics[j].sway_peak_to_peak, rel=1e-9)
+    assert replay.sway_peak_to_peak == max(m.sway_peak_to_peak for m in r.metrics)
+
+
+def test_sweep_settings_are_validated_naming_the_field(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text("[sweep]\nload_mass_rel = 1.5\n")
+    with pytest.raises(ConfigError, match="sweep.load_mass_rel"):
+        load_config(p)
