@@ -16,6 +16,7 @@ from controller.errors import ConfigError, require
 from controller.linkage import Linkage
 from drivers.device_config import DeviceConfig
 from drivers.protocol_v1.codec import ProtocolConfig
+from hil.offline.effects import LoopEffectsConfig
 from hil.offline.metrics import MetricsConfig
 from hil.offline.sweep import SweepConfig
 from runtime.config import RealtimeConfig, RecordingConfig, TelemetryConfig
@@ -75,6 +76,7 @@ class ExperimentConfig:
     device: DeviceConfig = DeviceConfig()          # which device backends the controller talks to (drivers/device.py)
     metrics: MetricsConfig = MetricsConfig()       # how Table II is measured (hil/offline/metrics.py)
     sweep: SweepConfig = SweepConfig()             # robustness sweeps (hil sweep, hil/offline/sweep.py)
+    loop_effects: LoopEffectsConfig = LoopEffectsConfig()   # offline: stale samples, late cycles (hil/offline/effects.py)
 
     def __post_init__(self) -> None:
         require(100.0 <= self.control_rate_hz <= 10000.0, "control_rate_hz", self.control_rate_hz,

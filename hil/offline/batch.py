@@ -22,6 +22,7 @@ from controller.config import ControllerConfig
 from controller.errors import ConfigError
 from controller.trajectory import Trajectory
 from drivers.device import rad_per_count
+from hil.offline.effects import draws, split
 
 
 # math's exp and tanh element by element: numpy's own differ from them in the last bit, and a bit
@@ -286,15 +287,38 @@ def run_batch(cfgs: list, case: int, progress=None) -> BatchResult:
     traj = Trajectory(c0.trajectory, c0.controller.nominal)
     rpc = np.array([rad_per_count(c.encoder.counts_per_rev, c.encoder.gear_ratio) for c in cfgs])
     E, TH, I = (np.empty((n + 1, ns)) for _ in range(3))
+    effects = [c.loop_effects for c in cfgs]
+    active = [e.active for e in effects]
+    if any(active) and not all(active) or len({e.late_fraction for e in effects}) > 1:
+        raise ConfigError("a batch's scenarios either all have [loop_effects] or none, with one late_fraction")
+    if active[0]:
+        d = [draws(e, n + 1) for e in effects]
+        stale = np.stack([s for s, _ in d], axis=1)
+        late = np.stack([la for _, la in d], axis=1)
+        first, second = split(effects[0], dt)
+    q_prev = th_prev = None
+    i_prev = np.zeros(ns)
     for k in range(n + 1):
         t = k * dt
         th_m = cam.update(k, plant.th) * 1e-6
         q_m = np.floor(plant.q / rpc + 0.5) * rpc                    # whole counts (ENCODER bytes 0-3)
+        if active[0]:                                                # a stale sample: the previous period's
+            use = stale[k] & (q_prev is not None)
+            q_now, th_now = q_m, th_m
+            if q_prev is not None:
+                q_m, th_m = np.where(use, q_prev, q_m), np.where(use, th_prev, th_m)
+            q_prev, th_prev = q_now, th_now
         e, i = ctrl.step(q_m, th_m, traj.sample(t), dt)
         E[k], TH[k], I[k] = e, th_m, i
         if k < n:
             mA = np.round(i * 1000.0)                                # whole mA (DRIVE_CMD bytes 0-1)
-            plant.step(np.clip(mA, -32768, 32767) * 0.001, dt)
+            cur = np.clip(mA, -32768, 32767) * 0.001
+            if active[0]:
+                plant.step(np.where(late[k], i_prev, cur), first)
+                plant.step(cur, second)
+            else:
+                plant.step(cur, dt)
+            i_prev = cur
         if progress is not None and k % 500 == 0:
             progress(k, n)
     return BatchResult(np.arange(n + 1) * dt, E, TH, I)

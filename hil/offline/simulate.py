@@ -17,6 +17,7 @@ from controller.cases import PAPER_CASES, make_controller
 from controller.trajectory import Trajectory
 from drivers.device import measurement_model
 from hil.config import ExperimentConfig
+from hil.offline.effects import draws, split
 from hil.offline.metrics import Metrics, compute_metrics
 from runtime.row import COLUMNS, row_of
 from virtual_rig.plant import CranePlant
@@ -42,15 +43,27 @@ def run_offline(cfg: ExperimentConfig, case: int) -> RunResult:
     mm = measurement_model(cfg)     # what the configured device backends' frames can carry
     crank, sway, applied = mm["crank_angle"], mm["sway_angle"], mm["current"]
     st = plant.state
+    eff = cfg.loop_effects
+    stale, late = draws(eff, n + 1) if eff.active else (None, None)
+    first, second = split(eff, dt)
+    m_prev, i_prev = None, 0.0
     for k in range(n + 1):
         t = k * dt
         camera.update(t, st.theta)
         m = Measurement(crank(st.q), sway(camera.latest.angle_urad * 1e-6))
+        if stale is not None:
+            m, m_prev = (m_prev if stale[k] and m_prev is not None else m), m
         ref = traj.sample(t)
         out = ctrl.step(m, ref, dt)
         rows[k] = row_of(t, out, ref)
         if k < n:
-            plant.step(applied(out.current_cmd), dt)
+            i = applied(out.current_cmd)
+            if late is None:
+                plant.step(i, dt)
+            else:                          # the period in two parts: a late command drives only the second
+                plant.step(i_prev if late[k] else i, first)
+                plant.step(i, second)
+            i_prev = i
     data = {c: rows[:, j] for j, c in enumerate(COLUMNS)}
     return RunResult(case, data, metrics_of(cfg, data))
 

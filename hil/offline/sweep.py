@@ -37,6 +37,8 @@ class SweepConfig:
     psd_latency_max_s: float = 0.005    # camera latency U(0, max) [s] (in whole control periods)
     psd_noise_max: float = 5e-5        # camera noise std U(0, max) [rad]
     encoder_counts_min: int = 4096      # counts per motor revolution: a power of 2 from this to the configured
+    stale_max: float = 0.0              # loop effects (hil/offline/effects.py): P(stale sample) U(0, max) per run
+    late_max: float = 0.0               # P(late cycle) U(0, max) per run
     limit_overshoot_m: float = 0.05     # pass limits: |max overshoot|, |SSE|, arrival sway p-p
     limit_sse_m: float = 0.005
     limit_sway_deg: float = 0.2
@@ -49,6 +51,8 @@ class SweepConfig:
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name.endswith(("_rel", "_max", "_max_s")) or f.name.startswith("limit_"):
+                if f.name in ("stale_max", "late_max"):
+                    require(isinstance(v, (int, float)) and 0 <= v <= 1, f"sweep.{f.name}", v, "must be in [0, 1]")
                 require(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, f"sweep.{f.name}", v,
                         "must be a finite number >= 0")
         for f in fields(self):
@@ -57,7 +61,8 @@ class SweepConfig:
 
 
 PARAMETERS = ("trolley_mass", "load_mass", "rope_length", "friction_scale", "torque_constant", "drag_torque",
-              "gust_force", "gust_start", "encoder_counts", "psd_latency_s", "psd_noise_std")
+              "gust_force", "gust_start", "encoder_counts", "psd_latency_s", "psd_noise_std", "stale_probability",
+              "late_probability")
 
 
 def scenario(exp, i: int):
@@ -79,6 +84,12 @@ def scenario(exp, i: int):
     p["encoder_counts"] = int(choices[int(rng.integers(len(choices)))])
     p["psd_latency_s"] = round(float(rng.uniform(0.0, sw.psd_latency_max_s)) * exp.control_rate_hz) / exp.control_rate_hz
     p["psd_noise_std"] = float(rng.uniform(0.0, sw.psd_noise_max))
+    p["stale_probability"] = float(rng.uniform(0.0, sw.stale_max))
+    p["late_probability"] = float(rng.uniform(0.0, sw.late_max))
+    effects = exp.loop_effects
+    if sw.stale_max > 0 or sw.late_max > 0:
+        effects = replace(effects, stale_probability=p["stale_probability"], late_probability=p["late_probability"],
+                          seed=2000 + i)
     cfg = replace(exp,
                   rig=replace(rig, trolley_mass=p["trolley_mass"], load_mass=p["load_mass"], rope_length=p["rope_length"],
                               coulomb_friction=rig.coulomb_friction * p["friction_scale"],
@@ -88,7 +99,8 @@ def scenario(exp, i: int):
                                        **({"wind": "gust", "wind_force": p["gust_force"], "wind_start": p["gust_start"],
                                            "wind_duration": 1.0} if d.wind == "none" and p["gust_force"] > 0 else {})),
                   encoder=replace(exp.encoder, counts_per_rev=p["encoder_counts"]),
-                  psd=replace(exp.psd, latency_s=p["psd_latency_s"], noise_std=p["psd_noise_std"], seed=1000 + i))
+                  psd=replace(exp.psd, latency_s=p["psd_latency_s"], noise_std=p["psd_noise_std"], seed=1000 + i),
+                  loop_effects=effects)
     return cfg, p
 
 
@@ -183,7 +195,7 @@ def write_outputs(out: Path, r: SweepResult, exp, worst: int = 5) -> list[Path]:
     fig.tight_layout()
     fig.savefig(out / f"sweep_case{r.case}_hist.png", dpi=80)
     plt.close(fig)
-    fig, ax = plt.subplots(3, 4, figsize=(14, 9))
+    fig, ax = plt.subplots(4, 4, figsize=(14, 12))
     sway = [m.sway_peak_to_peak for m in r.metrics]
     for a, k in zip(ax.flat, PARAMETERS):
         a.scatter([p[k] for p in r.params], sway, s=3, c=r.failed, cmap="coolwarm")

@@ -1,4 +1,6 @@
 """The batch simulator (numpy across scenarios) against the scalar offline simulator: to 1e-9, every case."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -27,3 +29,17 @@ def test_each_scenario_of_a_batch_is_its_scalar_offline_run(case):
         for col, got in (("position_error", b.position_error), ("sway_angle", b.sway_angle),
                          ("current_cmd", b.current_cmd)):
             assert np.max(np.abs(got[:, i] - d[col])) < 1e-9, (case, i, col, np.max(np.abs(got[:, i] - d[col])))
+
+
+@pytest.mark.parametrize("case", [2, 5, 7])
+def test_stale_samples_and_late_cycles_are_simulated_alike_in_both(case):
+    eff = {"loop_effects": {"stale_probability": 0.05, "late_probability": 0.03, "late_fraction": 0.6}}
+    cfgs = [load_config(None, {**s, **eff, "trajectory": {"duration": 6.0}}) for s in SCENARIOS[:3]]
+    cfgs = [replace(c, loop_effects=replace(c.loop_effects, seed=10 + i)) for i, c in enumerate(cfgs)]
+    b = run_batch(cfgs, case)
+    clean = run_offline(load_config(None, {**SCENARIOS[0], "trajectory": {"duration": 6.0}}), case).data
+    assert np.max(np.abs(b.current_cmd[:, 0] - clean["current_cmd"])) > 1e-3      # the effects change the run
+    for i, cfg in enumerate(cfgs):
+        d = run_offline(cfg, case).data
+        assert np.max(np.abs(b.current_cmd[:, i] - d["current_cmd"])) < 1e-9, (case, i)
+        assert np.max(np.abs(b.position_error[:, i] - d["position_error"])) < 1e-9, (case, i)

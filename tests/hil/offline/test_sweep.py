@@ -13,7 +13,8 @@ from hil.offline.sweep import run_sweep, scenario, write_outputs
 
 def short(n=6, batch=4):
     exp = load_config(None, {"trajectory": {"duration": 8.0}})
-    return replace(exp, sweep=replace(exp.sweep, n=n, batch=batch, seed=3))
+    # with the loop effects on: stale samples and late cycles replay too
+    return replace(exp, sweep=replace(exp.sweep, n=n, batch=batch, seed=3, stale_max=0.05, late_max=0.02))
 
 
 def test_scenario_i_is_the_same_whatever_n_and_stays_in_its_ranges():
