@@ -3,6 +3,7 @@ decoded values; `hil scan` lists the bus without sending."""
 import re
 import struct
 import threading
+import time
 
 import pytest
 
@@ -28,6 +29,13 @@ class Sniffer:
             if m is not None:
                 self.frames.append(m)
 
+    def wait_for(self, pred, timeout: float) -> None:
+        """Until a frame matching `pred` was seen (the rig is up and talking)."""
+        end = time.monotonic() + timeout
+        while not any(pred(m) for m in list(self.frames)):
+            assert time.monotonic() < end, "the rig never started talking"
+            time.sleep(0.05)
+
     def close(self):
         self._stop.set()
         self.t.join(5)
@@ -44,6 +52,8 @@ def test_dry_run_shows_the_rig_and_never_enables_the_drive(start_process, bus_ar
     cfg = write(tmp_path, "c.toml", (SLOW_OK if profile == "lab" else "") + "\n" + TOLERANT)
     sniff = Sniffer(bus_args[1])
     rig = start_process("rig", *bus_args[0], "--config", cfg, "--no-telemetry")
+    # a slow (emulated) host can take longer to start the rig than the dry run lasts
+    sniff.wait_for(lambda m: m.arbitration_id in (ProtocolConfig().encoder_id, 0x701), timeout=90)
     ctl = start_process("control", *bus_args[0], "--config", cfg, "--dry-run", "--duration", "2")
     ctl.p.wait(timeout=120)
     ctl.stop()
@@ -81,7 +91,7 @@ def test_scan_lists_the_lab_rig_without_sending(start_process, bus_args, tmp_pat
     # a dry run brings the drive up (heartbeats) and makes the nodes talk (SYNC), for the scan to see
     # (until the scan is done: under emulation starting the scan alone can take longer than a fixed dry run)
     ctl = start_process("control", *bus_args[0], "--config", cfg, "--dry-run", "--duration", "300")
-    ctl.wait_line(lambda s: s.startswith("dry-run t="), timeout=60)
+    ctl.wait_line(lambda s: s.startswith("dry-run t=") and "samples 0/0" not in s, timeout=120)   # the rig talks
     scan = start_process("scan", *bus_args[0], "--config", cfg, "--duration", "2", "--json")
     scan.p.wait(timeout=120)
     ctl.stop()
