@@ -34,7 +34,8 @@ class AntiSwaySMC(ControllerBase):
     def _adapt(self, crank_accel_ref: float, t_hat: float, dt: float) -> None:
         """After each period's command: nothing here (case 7 adapts its inertia)."""
 
-    def _law(self, m: Measurement, ref: Reference, dt: float) -> ControlOutput:
+    def _surface(self, m: Measurement, ref: Reference, dt: float):
+        """The estimates, the errors and the sliding function s_x of eq. (23)."""
         g = self.cfg.smc
         q, jac, x, xd, qd, th, thd = self._estimate(m, dt)
         e = x - ref.position
@@ -42,6 +43,11 @@ class AntiSwaySMC(ControllerBase):
         eth = th - ref.sway
         self.integral += e * dt
         s = g.c_x * e + ed + g.k_i * self.integral - g.c_theta * eth            # (23)
+        return jac, x, xd, qd, th, thd, e, eth, s
+
+    def _law(self, m: Measurement, ref: Reference, dt: float) -> ControlOutput:
+        g = self.cfg.smc
+        jac, x, xd, qd, th, thd, e, eth, s = self._surface(m, ref, dt)
         acc = ref.acceleration - self.eta * s / (abs(s) + g.delta) - g.k_x * s  # (27), (28)
         if self.lpf is not None:
             acc = self.lpf.step(acc, s, dt)                                     # (33)

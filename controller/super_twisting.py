@@ -32,12 +32,7 @@ class SuperTwistingSMC(AntiSwaySMC):
 
     def _law(self, m: Measurement, ref: Reference, dt: float) -> ControlOutput:
         g, st = self.cfg.smc, self.cfg.sta
-        q, jac, x, xd, qd, th, thd = self._estimate(m, dt)
-        e = x - ref.position
-        ed = xd - ref.velocity
-        eth = th - ref.sway
-        self.integral += e * dt
-        s = g.c_x * e + ed + g.k_i * self.integral - g.c_theta * eth               # (23)
+        jac, x, xd, qd, th, thd, e, eth, s = self._surface(m, ref, dt)            # (23)
         sgn = math.copysign(1.0, s) if s else 0.0
         acc = ref.acceleration - st.k1 * math.sqrt(abs(s)) * sgn + self.v - g.k_x * s
         self.v -= st.k2 * sgn * dt                                                 # v' = -k2 sgn(s)

@@ -217,7 +217,8 @@ class CranePlant:
 
     # --- dynamics -----------------------------------------------------------
     def _accel(self, q, qd, th, thd, current, t_dis, f_wind, sgn=0.0):
-        """(q_ddot, theta_ddot) from the Euler-Lagrange equations (module docstring)."""
+        """(q_ddot, theta_ddot) from the Euler-Lagrange equations (module docstring); `sgn` (+-1) is the
+        slipping direction of the stick-slip rail, held over the sub-step (unused by the smooth model)."""
         l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self._k
         c, s = math.cos(q), math.sin(q)
         r2 = l2sq - l1sq * c * c
@@ -226,32 +227,14 @@ class CranePlant:
         Jq = -l1 * s + l1sq * ((c * c - s * s) / r - l1sq * s * s * c * c / (r2 * r))
         cth, sth = math.cos(th), math.sin(th)
         xd = J * qd
-        if self._stribeck:
+        if self._stick_slip:
             v = xd / self.p.stribeck_velocity
-            fc = fc + self._stribeck * math.exp(-v * v)                    # static peak at rest
-        f_trolley = -dvx * xd - fc * math.tanh(xd / veps)
-        q_force = N * (kt * current - t_dis) - nnd * qd + J * (f_trolley + f_wind)
-        m11 = jeq + mt * J * J
-        m12 = m * l * cth * J
-        m22 = m * l * l
-        rhs1 = q_force - mt * J * Jq * qd * qd + m * l * sth * J * thd * thd
-        rhs2 = l * cth * f_wind - csw * thd - m * l * cth * Jq * qd * qd - mg * l * sth
-        det = m11 * m22 - m12 * m12
-        return (rhs1 * m22 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det
-
-    def _accel_slip(self, q, qd, th, thd, current, t_dis, f_wind, sgn):
-        """_accel with the stick-slip rail slipping in direction `sgn` (+-1, held over the sub-step)."""
-        l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self._k
-        p = self.p
-        c, s = math.cos(q), math.sin(q)
-        r2 = l2sq - l1sq * c * c
-        r = math.sqrt(r2)
-        J = l1 * c + l1sq * s * c / r                                      # eq. 13 (corrected)
-        Jq = -l1 * s + l1sq * ((c * c - s * s) / r - l1sq * s * s * c * c / (r2 * r))
-        cth, sth = math.cos(th), math.sin(th)
-        xd = J * qd
-        v = xd / p.stribeck_velocity
-        f_trolley = -dvx * xd - sgn * (fc + (p.static_friction - fc) * math.exp(-v * v))   # Stribeck
+            f_trolley = -dvx * xd - sgn * (fc + (self.p.static_friction - fc) * math.exp(-v * v))   # Stribeck
+        else:
+            if self._stribeck:
+                v = xd / self.p.stribeck_velocity
+                fc = fc + self._stribeck * math.exp(-v * v)                # static peak at rest
+            f_trolley = -dvx * xd - fc * math.tanh(xd / veps)
         q_force = N * (kt * current - t_dis) - nnd * qd + J * (f_trolley + f_wind)
         m11 = jeq + mt * J * J
         m12 = m * l * cth * J
@@ -306,7 +289,7 @@ class CranePlant:
                     qd = 0.0
                     acc = self._accel_braked
                 else:
-                    acc = self._accel_slip
+                    acc = self._accel
             a1, b1 = acc(q, qd, th, thd, current, td, fw, sgn)
             h2 = 0.5 * h
             a2, b2 = acc(q + h2 * qd, qd + h2 * a1, th + h2 * thd, thd + h2 * b1, current, td, fw, sgn)
