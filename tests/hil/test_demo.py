@@ -8,7 +8,7 @@ import pytest
 
 from tests.conftest import progress_time
 
-SHORT = "[safety]\nsensor_timeout_periods = 100.0\n[trajectory]\nduration = 6.0\n"
+SHORT = "[safety]\nsensor_timeout_periods = 250.0\n[trajectory]\nduration = 6.0\n"
 
 
 def pids(output: str) -> list[int]:

@@ -142,7 +142,7 @@ def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, ho
     cp, rp = next(_ports), next(_ports)
     ctl_z, rig_z = zenoh_args(cp, rp)
     cfg = tmp_path / "rt.toml"
-    cfg.write_text("[safety]\nsensor_timeout_periods = 100.0\n[trajectory]\nduration = 8.0\n")
+    cfg.write_text("[safety]\nsensor_timeout_periods = 250.0\n[trajectory]\nduration = 8.0\n")
     p, out = probe(f"tcp/127.0.0.1:{cp}")
     rig = start_process("rig", *bus_args[0], "--config", str(cfg), "--watchdog-ms", "300", *rig_z)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--config", str(cfg), "--run-dir",

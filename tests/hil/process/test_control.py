@@ -20,9 +20,9 @@ from tests.conftest import progress_time
 PROTO = ProtocolConfig()
 # This shared, noisy 2-core VM stalls a process for a few ms now and then, and for 20-140 ms a
 # few times an hour even at SCHED_FIFO (measured: docs/performance.md). The real-time runs allow
-# 100 periods of sensor silence and a 300 ms drive watchdog, so they test control and the
+# 250 periods of sensor silence and a 300 ms drive watchdog, so they test control and the
 # supervisor, not the host; the supervisor's reaction to silence is measured against that limit.
-TIMEOUT_PERIODS = 100
+TIMEOUT_PERIODS = 250   # 250 ms: a loaded 2-core CI host starved a process for 101 ms (the default is 5 periods)
 TOLERANT = f"[safety]\nsensor_timeout_periods = {TIMEOUT_PERIODS}.0\n"
 RIG_WATCHDOG = ("--watchdog-ms", "300")
 
@@ -225,7 +225,7 @@ def test_realtime_silent_rig_stops_within_the_sensor_timeout(start_process, bus_
     res, data = load_run(tmp_path / how)
     assert res["result"].startswith(("encoder silent", "PSD camera silent")), res["result"]
     frames = check_recording_complete(tmp_path / how, res, data)
-    # the timeout (100 periods = 100 ms), plus one period to notice, plus a margin for a loaded
+    # the timeout (TIMEOUT_PERIODS periods), plus one period to notice, plus a margin for a loaded
     # 2-core host (a CI run saw 168 ms while other jobs ran): well short of any other stop's time
     assert TIMEOUT_PERIODS * 0.001 - 0.002 <= stop_delay(frames) < TIMEOUT_PERIODS * 0.001 + 0.001 + 0.25
 
