@@ -148,7 +148,9 @@ class Demo:
         done = {c: r for c, r in results.items() if r["complete"]}
         if done:
             self.out("\nTable II over the bus in real time (sim) next to the paper's published values (paper):")
-            self.out(table_ii({c: Metrics(**r["metrics"]) for c, r in done.items()}))
+            self.out(table_ii({c: Metrics(**r["metrics"], arrival_window=tuple(r.get("metrics_arrival_window_s") or
+                                                                               (float("nan"),) * 2),
+                                          notes=tuple(r.get("metrics_notes") or ())) for c, r in done.items()}))
         for c, r in results.items():
             self.out(f"\ncase {c}: {r['result']}; " + timing_text(r["timing"]))
         data = {c: read_csv(Path(r["run_dir"]) / "timeseries.csv") for c, r in done.items()}

@@ -38,6 +38,7 @@ def test_demo_runs_a_case_prints_results_and_report_reproduces_them(start_proces
     out = demo.stop()
     assert demo.p.returncode == 0, out
     assert "Table II over the bus" in out and "wake-up jitter [us]" in out and "hil watch" in out
+    assert "arrival window [5.4, 6] s" in out                  # the run's own window (6 s run), not nan
     assert all(gone(p) for p in pids(out))
     case_dir = demo_dir(tmp_path / "runs") / "case5"
     res = json.loads((case_dir / "result.json").read_text())
