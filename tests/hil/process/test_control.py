@@ -27,6 +27,15 @@ TOLERANT = f"[safety]\nsensor_timeout_periods = {TIMEOUT_PERIODS}.0\n"
 RIG_WATCHDOG = ("--watchdog-ms", "300")
 
 
+def skip_if_the_host_starved_the_loop(res, limit_ms: float = 20.0) -> None:
+    """A loop the host stopped for tens of ms (measured: 107 ms once in a CI run on this 2-core host)
+    applies one command for that long: its Table II no longer measures the controller. Say so."""
+    worst = res["timing"]["wake_jitter_us"]["max"] / 1e3
+    if worst > limit_ms:
+        pytest.skip(f"the host stalled the control loop for {worst:.0f} ms ({res['timing']['overruns']} overruns): "
+                    "a real-time comparison of Table II is not meaningful for this run")
+
+
 def realtime_only(bus_args):
     if bus_args[0][1] == "socketcan":
         pytest.skip("timing is not meaningful under emulation")
@@ -173,6 +182,7 @@ def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_
     assert ctl.p.returncode == 0, ctl.output
     res, data = load_run(tmp_path / "rt")
     assert res["cycles"] == 15001
+    skip_if_the_host_starved_the_loop(res)
     off = run_offline(load_config(), 5).metrics
     m = res["metrics"]
     # Real time differs from lockstep only by sampling phase and up to ~1 ms of transport delay

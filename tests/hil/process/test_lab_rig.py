@@ -7,7 +7,7 @@ from hil.config import load_config
 from hil.offline.simulate import run_offline
 from tests.drivers.test_dbc_sensor import LAB
 from tests.hil.process.test_control import (TOLERANT, check_recording_complete, emulated, load_run, realtime_only,
-                                            run_pair, short_if_emulated, write)
+                                            run_pair, short_if_emulated, skip_if_the_host_starved_the_loop, write)
 
 # the lab file, with a heartbeat limit a loaded machine (or the emulating VM) cannot trip by starving a process
 LAB_TEXT = LAB.read_text().replace('file = "lab_psd.dbc"', f'file = "{LAB.parent / "lab_psd.dbc"}"')
@@ -95,6 +95,7 @@ def test_realtime_case5_through_cia402_and_dbc(start_process, bus_args, tmp_path
     res, data = load_run(tmp_path / "rt")
     if not res["complete"]:
         pytest.skip(f"the host starved the real-time run: {res['result']}")
+    skip_if_the_host_starved_the_loop(res)
     off = run_offline(load_config(cfg), 5).metrics
     m = res["metrics"]
     assert abs(m["max_overshoot"] - off.max_overshoot) < 0.005
