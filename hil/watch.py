@@ -113,6 +113,8 @@ def raw_line(key: str, payload=None, liveliness: str | None = None) -> str:
 def flat_lines(payload: dict) -> list[str]:
     """One flat JSON object per control cycle of a `telemetry` message: {"timestamp": experiment time [s],
     "cycle", and every column by name} (PlotJuggler's JSON streamers take it as it is)."""
+    if not isinstance(payload, dict):
+        return []
     cols = payload.get("columns") or []
     out = []
     for row in payload.get("rows") or []:

@@ -22,6 +22,15 @@ UNITS = {
 assert tuple(UNITS) == COLUMNS
 
 
+def row_schema() -> dict:
+    """The JSON Schema of one telemetry/MCAP row message: `cycle`, the columns with their units, `saturated`."""
+    props = {"cycle": {"type": "integer", "description": "control cycle number"}}
+    for k, (unit, meaning) in UNITS.items():
+        props[k] = {"type": "number", "unit": unit, "description": f"{meaning} [{unit}]"}
+    props["saturated"] = {"type": "boolean", "description": "the command hit the current limit"}
+    return {"title": "crane_hil.Row", "type": "object", "properties": props}
+
+
 def row_of(t: float, out, ref) -> tuple:
     """The row of one cycle at time `t` [s]: `out` a controller.base.ControlOutput, `ref` the
     controller.trajectory.Reference it was computed for."""

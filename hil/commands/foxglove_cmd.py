@@ -14,7 +14,7 @@ import time
 
 from controller.errors import ConfigError
 from hil.commands.watch_cmd import add_zenoh_options, open_zenoh
-from runtime.row import UNITS
+from runtime.row import row_schema
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
@@ -26,14 +26,6 @@ def add_subparser(sub) -> None:
     p.add_argument("--mcap", metavar="FILE", help="also record what is served to this MCAP file")
     add_zenoh_options(p)
     p.set_defaults(func=run)
-
-
-def row_schema() -> dict:
-    props = {"cycle": {"type": "integer", "description": "control cycle number"},
-             "saturated": {"type": "boolean", "description": "the command hit the current limit"}}
-    for k, (unit, meaning) in UNITS.items():
-        props[k] = {"type": "number", "unit": unit, "description": f"{meaning} [{unit}]"}
-    return {"title": "crane_hil.Row", "type": "object", "properties": props}
 
 
 class Bridge:
@@ -83,7 +75,8 @@ def run(args) -> int:
             payload = json.loads(s.payload.to_bytes())
         except ValueError:
             return
-        bridge.on_sample(str(s.key_expr), payload)
+        if isinstance(payload, dict):          # anything else on the key is not ours: ignored
+            bridge.on_sample(str(s.key_expr), payload)
 
     server = foxglove.start_server(name="crane-hil", host=args.host, port=args.port)
     sub = session.declare_subscriber(key, on_sample)

@@ -21,7 +21,7 @@ import numpy as np
 
 from controller.errors import ConfigError
 from hil.offline.report import read_csv
-from runtime.row import COLUMNS, UNITS
+from runtime.row import COLUMNS, row_schema
 
 CRANE_DBC = Path(__file__).resolve().parents[2] / "drivers" / "crane.dbc"
 TIMING_UNITS = {"cycle": ("-", "control cycle number"), "wake_jitter_us": ("us", "wake-up lateness of the cycle"),
@@ -75,8 +75,7 @@ def export_mcap(run_dir: Path, out: Path | None = None) -> tuple[Path, dict]:
                           sequence=counts.get(topic, 0))
             counts[topic] = counts.get(topic, 0) + 1
 
-        ch_row = channel("/crane/row", "crane_hil.Row", _schema("control cycle", {"cycle": ("-", "control cycle"),
-                                                                                 **UNITS}))
+        ch_row = channel("/crane/row", "crane_hil.Row", json.dumps(row_schema()).encode())
         n = len(rows["time"])
         cols = [rows[c] for c in COLUMNS]
         for k in range(n):
