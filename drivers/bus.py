@@ -93,6 +93,15 @@ def bus_argv(kw: dict) -> list[str]:
     return argv + (["--bus-kwargs", *extra] if extra else [])
 
 
+def interface_echoes(bus: can.BusABC) -> bool:
+    """Whether the interface hands a sender its own frames back (udp_multicast always does; python-can
+    buses opened with receive_own_messages). Only then may a received frame be taken for an echo."""
+    inner = getattr(bus, "_bus", bus)                   # through runtime.recording.TappedBus
+    if type(inner).__name__ == "UdpMulticastBus":
+        return True
+    return bool(getattr(inner, "receive_own_messages", False))
+
+
 class ReceiveErrors:
     """`bus.recv` that never raises: a receive error (a datagram the interface cannot unpack, such
     as junk on udp_multicast, or a bus fault) is counted and reads as "nothing received"; a bus that
@@ -129,6 +138,8 @@ def resolve(cfg: BusConfig) -> dict:
         if "interface" in given:
             raise ConfigError(f"interface = {given['interface']!r}: {exc}") from None
         kw = {}   # nothing configured anywhere: our default
+    except (ValueError, TypeError) as exc:         # python-can's own checks, e.g. a port outside 0-65535
+        raise ConfigError(f"bus options {given}: {exc}") from None
     if not kw.get("interface"):
         if vcan0_present():
             kw = {"interface": "socketcan", "channel": "vcan0", **given}

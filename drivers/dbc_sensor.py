@@ -99,6 +99,7 @@ class DbcMap:
     sign: int
     offset: float                      # [unit] at sway_angle 0
     valid_value: int
+    on_sync: bool = False              # sampled on SYNC (else on the sensor's own clock)
 
     def sway_of(self, data: bytes) -> float:
         """sway_angle [rad] of a frame (the fast path)."""
@@ -160,6 +161,13 @@ def load_map(cfg, sway_limit_deg: float) -> DbcMap:
         s = by_name.get(getattr(cfg, setting))
         if f is not None and s.multiplexer_ids and tuple(s.multiplexer_ids) != mux_ids:
             raise ConfigError(f"device.dbc.{setting} = {f.name!r}: on another multiplexer page than the angle signal")
+    dbc_unit = {"deg": "deg", "\u00b0": "deg", "degree": "deg", "degrees": "deg", "rad": "rad", "mrad": "mrad",
+                "urad": "urad", "\u00b5rad": "urad"}.get((sig.unit or "").strip().lower())
+    if dbc_unit is not None and dbc_unit != cfg.unit:
+        raise ConfigError(f"device.dbc.unit = {cfg.unit!r}, but {path.name} gives signal {sig.name} the unit "
+                          f"{sig.unit!r}: every angle would be off by {UNIT_RAD[dbc_unit] / UNIT_RAD[cfg.unit]:.4g}x")
+    send_type = str(getattr(msg, "send_type", None) or "")
+    on_sync = cfg.sampling == "sync" or (cfg.sampling == "auto" and "sync" in send_type.lower())
     # the signal must hold every angle the supervisor can still accept, both ways
     per_unit = UNIT_RAD[cfg.unit]
     need = math.radians(sway_limit_deg) / per_unit
@@ -169,7 +177,7 @@ def load_map(cfg, sway_limit_deg: float) -> DbcMap:
             raise ConfigError(f"device.dbc.angle_signal = {cfg.angle_signal!r}: its range [{lo:g}, {hi:g}] {cfg.unit} "
                               f"cannot hold +-safety.sway_limit_deg = {sway_limit_deg} deg around offset {cfg.offset:g}")
     return DbcMap(msg.frame_id, msg.is_extended_frame, msg.length, angle, valid, counter, crc, mux, mux_ids,
-                  per_unit, cfg.sign, cfg.offset, cfg.valid_value)
+                  per_unit, cfg.sign, cfg.offset, cfg.valid_value, on_sync)
 
 
 class DbcSensor(Device):
@@ -180,17 +188,24 @@ class DbcSensor(Device):
         self.cfg = exp.device.dbc
         self.map = m = load_map(self.cfg, exp.safety.sway_limit_deg)
         self.rx_ids = frozenset({m.can_id | (EXTENDED if m.extended else 0)})
+        self.sampled_on_sync = m.on_sync
         self._sway = Sample(period=1.0 / self.cfg.rate_hz)
         self.rejected = {"wrong_length": 0, "wrong_format": 0, "bad_crc": 0, "stale_counter": 0, "out_of_sequence": 0}
         self.accepted = self.lost = self.other_pages = self.resyncs = 0
         self._last_counter: int | None = None
         self._new_seq: tuple[int, int] | None = None
         self._gap = min(MAX_GAP, (1 << m.counter.length) // 2) if m.counter else 0
+        self._since: dict[str, int] = {}
+        self.map_name = f"DBC message {self.cfg.message} 0x{m.can_id:X}"
         self.last_rejection: str | None = None
 
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected[reason] += 1
         self.last_rejection = f"{reason}: {detail}"
+        self._since[reason] = self._since.get(reason, 0) + 1
+        counts = ", ".join(f"{n} {k}" for k, n in self._since.items())
+        self._sway.rejected_since = (f"frames of {self.map_name} arrive but are rejected ({counts} since the last "
+                                     f"good one; last: {detail})")
 
     def handle(self, msg: can.Message, now: float) -> None:
         m = self.map
@@ -228,6 +243,9 @@ class DbcSensor(Device):
         valid = m.valid is None or m.valid.raw(data) == m.valid_value
         self._sway.put(m.sway_of(data), valid, now, self._sway.seq + seq_step)
         self.accepted += 1
+        if self._since:
+            self._since.clear()
+            self._sway.rejected_since = None
 
     def update(self, r: Reading, roles: frozenset[str], now: float) -> None:
         r.sway_angle = self._sway

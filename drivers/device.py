@@ -50,7 +50,10 @@ class Sample:
     count: int = 0             # frames that carried it
     t_sample: float = -math.inf  # when it was sampled [s]: the SYNC it answers, else its arrival
     sync_driven: bool = False  # sampled on SYNC: silent only if a SYNC goes unanswered
-    pending: deque = field(default_factory=lambda: deque(maxlen=64))   # send times of unanswered SYNCs
+    # send times of unanswered SYNCs: room for the longest sensor timeout (1 s) at 10 kHz, so the
+    # oldest one, which the silence is measured from, is never pushed out (at 64 the check was off)
+    pending: deque = field(default_factory=lambda: deque(maxlen=16384))
+    rejected_since: str | None = None   # frames of this sensor rejected since its last good one, and why
 
     def age(self, now: float) -> float:
         """How old the latest sample is [s]."""
@@ -130,6 +133,8 @@ class Device:
 
     name = "device"                      # its key in BACKENDS
     rx_ids: frozenset[int] = frozenset()
+    master_ids: frozenset[int] = frozenset()   # what only this controller sends (drive commands, NMT, ...)
+    sampled_on_sync = True               # with [device.sync]: its samples answer SYNC (else: its own clock)
 
     def start(self, deadline: float) -> None:
         """Bring-up before the loop (configure the node); raise DeviceError naming what failed."""
@@ -158,6 +163,16 @@ class Device:
     def forget_sequences(self) -> None:
         """Frames were knowingly skipped: follow counters afresh."""
 
+    def stop_wait_s(self) -> float:
+        """Drives: how long the stop may hold a quick stop for the drive's ramp to end [s]. 0: the
+        drive ramps down on its own once told (protocol v1 leaves ENABLED at the first QUICK_STOP),
+        so one QUICK_STOP and then the disable are sent."""
+        return 0.0
+
+    def stopped(self) -> bool:
+        """Drives: the quick stop has ended (the axis is at rest or the drive disabled itself)."""
+        return False
+
     def stop(self) -> None:
         """Leave the node safe (drives: disabled). Must not raise."""
 
@@ -170,6 +185,7 @@ class DeviceError(Exception):
 
 
 EXTENDED = 1 << 31
+MASTER_LISTEN_S = 0.3     # start-up listens this long for another master (at 1 kHz: ~300 of its frames)
 # linux/can/error.h: error frame classes (in the identifier) and controller status (data byte 1)
 CAN_ERR_CRTL, CAN_ERR_BUSOFF = 0x004, 0x040
 CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE = 0x10, 0x20
@@ -201,6 +217,7 @@ def open_devices(bus: can.BusABC, exp, lockstep: bool = False) -> "DeviceSet":
     drive = drive_cls(exp, port, lockstep)
     sensor = drive if sensor_cls is drive_cls else sensor_cls(exp, port, lockstep)
     ds = DeviceSet(bus, drive, sensor, port)
+    ds.period = exp.dt
     if cfg.sync.enabled:
         ds.sync_cob_id = cfg.sync.cob_id
     return ds
@@ -243,6 +260,7 @@ class DeviceSet:
         self._reads = 0
         self._bus_state_alarm: str | None = None
         self._last_keepalive = -math.inf
+        self.period = 0.001                   # the control period [s] (open_devices sets it)
 
     # -- receive ------------------------------------------------------------------
     def recv(self, timeout: float) -> can.Message | None:
@@ -314,9 +332,11 @@ class DeviceSet:
             now = time.monotonic()
             for d in self.devices:
                 d.on_sync()
-            for smp in (self.reading.crank_angle, self.reading.sway_angle):
-                smp.sync_driven = True
-                smp.pending.append(now)
+            r = self.reading
+            for smp, dev in ((r.crank_angle, self.drive), (r.sway_angle, self.sway_sensor)):
+                if dev.sampled_on_sync:
+                    smp.sync_driven = True
+                    smp.pending.append(now)
         return token
 
     def keepalive(self, now: float) -> None:
@@ -335,23 +355,56 @@ class DeviceSet:
             lost += st.get("frames_lost", 0)
         return rej, lost
 
-    def start(self, deadline: float) -> None:
+    def start(self, deadline: float, listen_s: float = MASTER_LISTEN_S) -> None:
+        """Listen first (`listen_s`, sending nothing): another master's SYNC or drive commands on the
+        bus mean a run is live, and start-up (NMT, SDO, a disabled command) would take it over.
+        Then each backend's start-up."""
+        other = self.another_master(listen_s)
+        if other:
+            raise DeviceError(f"another master is running this rig: {other} on the bus; stop it first "
+                              "(starting here would take its drive over)")
         for d in self.devices:
             d.start(deadline)
+
+    def another_master(self, window_s: float) -> str | None:
+        """The frames only a master sends (devices' master_ids, the SYNC COB-ID) heard within `window_s`."""
+        ids = set().union(*(d.master_ids for d in self.devices))
+        if self.sync_cob_id is not None:
+            ids.add(self.sync_cob_id)
+        seen: dict[int, int] = {}
+        end = time.monotonic() + window_s
+        while (left := end - time.monotonic()) > 0:
+            msg = self.recv(left)
+            if msg is not None and not msg.is_error_frame and msg.arbitration_id in ids and not msg.is_extended_id:
+                seen[msg.arbitration_id] = seen.get(msg.arbitration_id, 0) + 1
+        return ", ".join(f"0x{i:03X} x{n} in {window_s:g} s" for i, n in sorted(seen.items())) or None
 
     def forget_sequences(self) -> None:
         for d in self.devices:
             d.forget_sequences()
 
     def stop(self) -> None:
-        """Quick stop, then disable (2 ms later, so the drive sees the quick stop on its own tick), then
-        each backend's own shutdown. Never raises: the bus may be gone."""
-        for cmd in (QUICK_STOP, DISABLE):
-            try:
-                self.command(cmd)
-            except Exception:
-                pass
-            time.sleep(0.002)
+        """Quick stop, held until the drive reports its ramp has ended (at most drive.stop_wait_s(): the
+        quick stop is repeated every control period, with SYNC, so the drive keeps answering and its
+        watchdog keeps being fed), then disable voltage (never while the ramp runs, unless the bound
+        expires), then each backend's own shutdown. Never raises: the bus may be gone."""
+        try:
+            self.command(QUICK_STOP)
+            wait = self.drive.stop_wait_s()
+            end = time.monotonic() + wait
+            period = max(0.001, self.period)
+            while time.monotonic() < end:
+                self.poll(time.monotonic(), min(period, max(0.0, end - time.monotonic())))
+                self.read(time.monotonic())
+                if self.drive.stopped():
+                    break
+                self.command(QUICK_STOP)
+        except Exception:
+            pass
+        try:
+            self.command(DISABLE)
+        except Exception:
+            pass
         for d in self.devices:
             try:
                 d.stop()

@@ -15,8 +15,10 @@ LAN reaches it (hop limit 0 only limits what this host *sends*), and one junk da
   copy is dropped and counted in `tx_dropped`;
 - a socket never receives its own frames (SocketCAN's default), and a datagram that is not a
   well-formed frame is counted in `rx_malformed` and skipped, never raised;
-- joining: a new instance connects at once to the instances with earlier names, and waits up to
-  2 * RELIST_S for those with later names (they list the folder every RELIST_S) to connect to it.
+- joining: a new socket is bound and listening before it appears under its name (renamed into
+  place), and a refused peer's socket is removed only when its process is gone; a new instance
+  connects at once to the instances with earlier names, and waits up to 2 * RELIST_S for those
+  with later names (they list the folder every RELIST_S, while they poll) to connect to it.
   A frame sent before a peer has connected does not reach that peer (a node not yet on the wire).
 
 Use it as any python-can interface: ``can.Bus(interface="crane_local", channel="crane")``,
@@ -46,6 +48,7 @@ _EXT, _RTR, _ERR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
 _instances = itertools.count()
 MAX_SEND_WAIT_S = 1.0
 RELIST_S = 0.25
+LOOK_S = 0.005                    # how often send/recv look for peers that came (the listener wakes recv too)
 
 
 def bus_root() -> str:
@@ -73,6 +76,18 @@ def _private_dir(path: str) -> None:
     if st.st_mode & 0o077:
         raise can.CanInitializationError(f"crane_local: {path} has mode {stat.S_IMODE(st.st_mode):04o}; "
                                          "it must be 0700 so no other user can send on the bus")
+
+
+def _pid_alive(sock_name: str) -> bool:
+    """Whether the process in a socket's name `<pid>-<n>.sock` still runs (a name not ours: yes)."""
+    try:
+        pid = int(sock_name.split("-", 1)[0])
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (ValueError, OSError):
+        return True
+    return True
 
 
 def pack(msg: can.Message) -> bytes:
@@ -120,17 +135,27 @@ class LocalBus(can.BusABC):
         self.name = f"{os.getpid():010d}-{next(_instances):04d}.sock"
         self.path = os.path.join(self.dir, self.name)
         self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        # bound under a name peers do not list, listening, then renamed into place: a peer that
+        # connected between bind() and listen() was refused and took the live socket for a stale one
+        tmp = os.path.join(self.dir, f".{self.name[:-len('.sock')]}.j")     # no longer than the final path
         try:
-            self._listener.bind(self.path)
+            self._listener.bind(tmp)
             self._listener.listen(64)
+            os.rename(tmp, self.path)
         except OSError as exc:
             self._listener.close()
+            for f in (tmp, self.path):
+                try:
+                    os.unlink(f)
+                except OSError:
+                    pass
             raise can.CanInitializationError(f"crane_local: cannot bind {self.path}: {exc}") from exc
         self._listener.setblocking(False)
         self._conns: dict[str, socket.socket] = {}   # peer name (or "in-<fd>" for accepted) -> connection
         self._peer_gone: set[str] = set()             # peers that cannot take frames any more
         self._dir_mtime = -1
         self._next_list = 0.0
+        self._next_look = 0.0
         self._own: list[can.Message] = []
         self.tx_frames = 0
         self.tx_dropped = 0       # frame copies a peer could not take (its buffer full: it is stalled)
@@ -156,6 +181,11 @@ class LocalBus(can.BusABC):
 
     # -- peers: one SEQPACKET connection per pair (the later name connects to the earlier) --------
     def _refresh_peers(self) -> None:
+        now = time.monotonic()
+        self._accept()                    # peers that connected to us: at once, so no frame misses them
+        if now < self._next_look:
+            return                        # the folder at most every LOOK_S (a stat costs ~10 us a frame)
+        self._next_look = now + LOOK_S
         try:
             mtime = os.stat(self.dir).st_mtime_ns
         except OSError:
@@ -177,11 +207,12 @@ class LocalBus(can.BusABC):
             try:
                 c.connect(os.path.join(self.dir, n))
             except (ConnectionRefusedError, FileNotFoundError):
-                c.close()                 # a process that ended without unlinking its socket
-                try:
-                    os.unlink(os.path.join(self.dir, n))
-                except OSError:
-                    pass
+                c.close()
+                if not _pid_alive(n):      # a process that ended without unlinking its socket
+                    try:
+                        os.unlink(os.path.join(self.dir, n))
+                    except OSError:
+                        pass
                 continue
             except OSError:
                 c.close()
@@ -226,7 +257,6 @@ class LocalBus(can.BusABC):
             raise can.CanOperationError("crane_local: bus is shut down")
         buf = pack(msg)
         self._refresh_peers()
-        self._accept()
         wait = MAX_SEND_WAIT_S if timeout is None else max(0.0, timeout)
         deadline = time.monotonic() + wait
         for key, c in list(self._conns.items()):

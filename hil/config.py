@@ -27,6 +27,10 @@ from virtual_rig.scenarios import scenario_overrides
 from virtual_rig.sensors import EncoderConfig, PsdConfig
 
 
+MAX_SENSOR_TIMEOUT_S = 1.0      # the SYNC pending list (drivers/device.py Sample) covers this at 10 kHz
+MAX_CYCLES = 7_200_000          # 2 h at 1 kHz
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """The controller process's safety supervisor (hil/process/control.py). Any of these stops the run safely."""
@@ -55,6 +59,12 @@ class SafetyConfig:
         require(self.position_min < self.position_max, "safety.position_min/position_max",
                 (self.position_min, self.position_max), "position_min must be below position_max")
         require(0 < self.sway_limit_deg <= 90, "safety.sway_limit_deg", self.sway_limit_deg, "must be in (0, 90] deg")
+        # upper bounds: beyond these a check is off in all but name (the rig's LSPB v_max is 0.4 m/s,
+        # its fastest swing within 20 deg ~80 deg/s)
+        for name, top in (("lockstep_timeout_s", 600.0), ("first_contact_timeout_s", 600.0), ("enable_timeout_s", 60.0),
+                          ("max_trolley_speed", 10.0), ("max_sway_rate_deg_s", 3600.0)):
+            require(getattr(self, name) <= top, f"safety.{name}", getattr(self, name),
+                    f"must be <= {top:g}: a larger value disables the check")
 
 
 @dataclass(frozen=True)
@@ -97,6 +107,12 @@ class ExperimentConfig:
         require(abs(tr.start_position - rig.initial_position) < 1e-3, "trajectory.start_position",
                 tr.start_position, f"must equal rig.initial_position = {rig.initial_position} m")
 
+        require(self.safety.sensor_timeout_periods / self.control_rate_hz <= MAX_SENSOR_TIMEOUT_S,
+                "safety.sensor_timeout_periods", self.safety.sensor_timeout_periods,
+                f"is longer than {MAX_SENSOR_TIMEOUT_S:g} s at {self.control_rate_hz:g} Hz: a sensor that silent is gone")
+        require(self.n_steps <= MAX_CYCLES, "trajectory.duration", self.trajectory.duration,
+                f"is {self.n_steps} cycles at {self.control_rate_hz:g} Hz; at most {MAX_CYCLES} (the recording is "
+                "reserved in memory at the start)")
         slowest = min(self.encoder.rate_hz, self.psd.rate_hz)
         require(self.safety.sensor_timeout_periods / self.control_rate_hz > 1.0 / slowest,
                 "safety.sensor_timeout_periods", self.safety.sensor_timeout_periods,
@@ -181,7 +197,7 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
         data = _merge(data, {"rig": {"initial_position": tr_x0}})
     base = Path(path).resolve().parent if path is not None else None
     dev = data.get("device", {})
-    for table, key in (("dbc", "file"), ("cia402", "eds")):     # file names relative to the TOML's folder
+    for table, key in (("dbc", "file"), ("cia402", "eds"), ("cia402", "dcf")):     # file names relative to the TOML's folder
         v = dev.get(table, {}).get(key) if isinstance(dev.get(table), dict) else None
         if isinstance(v, str) and v and base is not None and not Path(v).expanduser().is_absolute():
             data = _merge(data, {"device": {table: {key: str(base / Path(v).expanduser())}}})

@@ -36,14 +36,19 @@ def git_revision(where: Path = Path(__file__).resolve().parent) -> str | None:
     outside a git checkout (an installed wheel) or without git."""
     try:
         rev = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=2.0)
+                             timeout=5.0)
         if rev.returncode != 0:
             return None
-        dirty = subprocess.run(["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=2.0)
-        return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return None
+    try:       # on a slow file system (the VM's 9p share) status can take seconds: keep the revision
+        # --no-optional-locks: a status cut short must not leave .git/index.lock behind in the checkout
+        dirty = subprocess.run(["git", "--no-optional-locks", "-C", str(where), "status", "--porcelain",
+                                "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=1.5)
+        return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return rev.stdout.strip() + "+status-unknown"
 
 
 def iso(t: float) -> str:

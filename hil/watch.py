@@ -11,6 +11,12 @@ import json
 import math
 import time
 
+from runtime.telemetry import invalid_sample
+
+
+def sample_kind(key: str) -> str:
+    """What a telemetry key carries: its last chunk (`rig/state` for the rig's)."""
+    return "rig/state" if key.endswith("/rig/state") else key.rsplit("/", 1)[-1]
 
 
 class WatchState:
@@ -22,7 +28,10 @@ class WatchState:
         self.events: collections.deque = collections.deque(maxlen=10)
         self.status: dict[str, dict] = {}
         self.messages = 0
+        self.malformed = 0                 # messages on the key that are not ours: counted, dropped
+        self.last_malformed: str | None = None
         self.rows = 0
+        self.row_runs: dict[str, float] = {}   # run id of the rows -> when last seen: two at once, two publishers
         self.gaps = 0                      # telemetry cycles missing between messages since joining
         self.first_cycle: int | None = None   # the first cycle this watcher saw (joined late: > 0)
         self._last_cycle: int | None = None
@@ -34,12 +43,18 @@ class WatchState:
 
     def on_sample(self, key: str, payload: dict, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
+        kind = sample_kind(key)
+        why = invalid_sample(kind, payload)
+        if why is not None:
+            self.malformed += 1
+            self.last_malformed = f"{key}: {why}"
+            return
         self.messages += 1
-        kind = key.rsplit("/", 1)[-1]
-        if key.endswith("/rig/state"):
+        if kind == "rig/state":
             self.rig_state = payload
         elif kind == "telemetry":
             cols, rows = payload["columns"], payload["rows"]
+            self.row_runs[str(payload.get("run"))] = now
             if rows:
                 first = rows[0][0]
                 if self._last_cycle is not None and first > self._last_cycle + 1:
@@ -70,6 +85,12 @@ class WatchState:
         joined = f" (joined at cycle {self.first_cycle})" if self.first_cycle else ""
         out.append(f"telemetry  {self.row_rate(now):7.1f} cycles/s   {self.rows} cycles, {self.messages} messages, "
                    f"{self.gaps} cycles missed{joined}")
+        recent = sorted(r for r, t in self.row_runs.items() if t >= (time.monotonic() if now is None else now) - self._window)
+        if len(recent) > 1:
+            out.append(f"WARNING    {len(recent)} publishers of rows on the key (runs {', '.join(recent)}): an impostor, "
+                       "or two rigs with one name")
+        if self.malformed:
+            out.append(f"DROPPED    {self.malformed} malformed messages on the key (last: {self.last_malformed})")
         r = self.latest_row
         if r:
             out.append(f"cycle {r['cycle']:>6}  t = {r['time']:7.3f} s   state {self._state()}")
@@ -101,19 +122,24 @@ class WatchState:
 
 
 def raw_line(key: str, payload=None, liveliness: str | None = None) -> str:
+    """One JSON line per message, as received (a debugging tap): a message that is not ours says why."""
     rec = {"key": key, "t_recv": time.time()}
     if liveliness is not None:
         rec["liveliness"] = liveliness
     else:
         rec["payload"] = payload
+        why = invalid_sample(sample_kind(key), payload)
+        if why is not None:
+            rec["malformed"] = why
     return json.dumps(rec)
 
 
 
 def flat_lines(payload: dict) -> list[str]:
     """One flat JSON object per control cycle of a `telemetry` message: {"timestamp": experiment time [s],
-    "cycle", and every column by name} (PlotJuggler's JSON streamers take it as it is)."""
-    if not isinstance(payload, dict):
+    "cycle", and every column by name} (PlotJuggler's JSON streamers take it as it is). A message
+    that is not a valid telemetry batch gives none."""
+    if invalid_sample("telemetry", payload) is not None:
         return []
     cols = payload.get("columns") or []
     out = []

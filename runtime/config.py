@@ -12,6 +12,8 @@ from controller.errors import require
 class RealtimeConfig:
     """OS real-time set-up of the controller process; each step is skipped with a warning where not permitted."""
     sched_priority: int = 80     # SCHED_FIFO priority 1..99; 0 keeps the normal scheduler
+    rig_sched_priority: int = 70  # the virtual rig's (hil rig): real-time too, but below the controller, which
+                                  # must win the CPU when both are due (0: the normal scheduler)
     cpu: int = -1                # pin the process to this CPU; -1 leaves the affinity alone
     lock_memory: bool = True     # mlockall(MCL_CURRENT | MCL_FUTURE)
     freeze_gc: bool = True       # gc.freeze() + gc.disable() for the run
@@ -20,6 +22,8 @@ class RealtimeConfig:
 
     def __post_init__(self) -> None:
         require(0 <= self.sched_priority <= 99, "realtime.sched_priority", self.sched_priority, "must be in [0, 99]")
+        require(0 <= self.rig_sched_priority <= 99, "realtime.rig_sched_priority", self.rig_sched_priority,
+                "must be in [0, 99]")
         require(self.cpu >= -1, "realtime.cpu", self.cpu, "must be a CPU number or -1")
         require(0 <= self.spin_us <= 5000, "realtime.spin_us", self.spin_us, "must be in [0, 5000] us")
         require(0 <= self.gil_switch_us <= 5000, "realtime.gil_switch_us", self.gil_switch_us, "must be in [0, 5000] us")

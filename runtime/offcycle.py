@@ -3,7 +3,7 @@
 The cycle only calls `offer()`: a deque append (atomic under the GIL, no lock, no wake-up of the
 worker), or, when the queue is full, a drop that is counted. The worker polls every `poll_s` and
 runs at normal priority, so a slow disk or a slow subscriber cannot delay a control cycle.
-Recording and telemetry both use this.
+Telemetry uses this (the recording is written by processes of its own: runtime/offprocess.py).
 """
 from __future__ import annotations
 

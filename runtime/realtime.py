@@ -82,6 +82,21 @@ def apply_realtime(cfg: RealtimeConfig) -> RealtimeSetup:
     return rt
 
 
+def demote(rt: RealtimeSetup, why: str) -> bool:
+    """Leave SCHED_FIFO for the normal scheduler during the run (once; True if it was applied): a
+    process that cannot keep its clock never sleeps, and at FIFO priority it would then starve
+    everything below it on its core, the controller's start-up included (seen in the emulating VM)."""
+    if rt._old_sched is None or os.sched_getscheduler(0) != os.SCHED_FIFO:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        return False
+    rt.report.append(f"SCHED_FIFO dropped for the normal scheduler: {why}")
+    rt.warnings.append(f"SCHED_FIFO dropped: {why}")
+    return True
+
+
 def restore_realtime(rt: RealtimeSetup) -> None:
     """Back to a normal process (after the run: writing the recording must not run at FIFO priority)."""
     if rt._old_sched is not None:

@@ -2,69 +2,105 @@
 default; `.asc`, `.blf`, `.mf4`, `.trc`, `.csv` by the file's extension), which can.LogReader and
 `can.player` read back, written off the control cycle.
 
-`TappedBus` wraps the bus the drivers use and hands every frame sent or received to a
-`BoundedWorker`; the cycle never touches the disk.
+`TappedBus` wraps the bus the drivers use and hands every frame sent or received to `BusLog`;
+the cycle never touches the disk, nor formats a line: writers run in processes of their own
+(runtime/offprocess.py).
 """
 from __future__ import annotations
 
-import csv
 import threading
 import time
 from pathlib import Path
 
 import can
+import numpy as np
 
-from runtime.offcycle import BoundedWorker
+from drivers.bus import interface_echoes
+from runtime.offprocess import HEADER_BYTES, SharedChild
+from runtime.recording_writer import (CYCLES, FRAME, FRAMES_STORED, FRAMES_WRITTEN, ROWS_WRITTEN, TIMING_WRITTEN,
+                                      frame_flags)
 
 
 class BusLog:
-    """Writes frames from its own thread. The candump default is flushed after every batch (every few
-    ms), so a kill -9 leaves whole lines that can.LogReader reads to the end; text formats (.asc,
-    .trc, .csv) are flushed the same way; binary ones (.blf, .mf4) keep python-can's own buffering
-    and are complete once the run ends (docs/architecture.md)."""
+    """bus.log, written by a process of its own (runtime/recording_writer.py) from a ring of frames in
+    shared memory: `offer()` only packs the frame into its slot. The writer takes the frames every
+    20 ms and flushes text formats (candump `.log`, `.asc`, `.trc`, `.csv`) each time, so a kill -9
+    of the control process leaves whole lines, and the writer still writes every frame stored before
+    it; binary ones (.blf, .mf4) keep python-can's own buffering and are complete once it ends.
+    A full ring drops the frame and counts it (`dropped`), and the run stops on it."""
 
-    def __init__(self, path: Path, channel: str = "can0"):
+    def __init__(self, path: Path, channel: str = "can0", capacity: int = 1 << 17, wait: bool = True):
+        """Starts the writer, which opens the file (raises OSError where it cannot; with `wait` false,
+        `started()` does: so that several writers start at once)."""
         self.path = Path(path)
-        if self.path.suffix.lower() == ".log":
-            self._writer = can.CanutilsLogWriter(str(self.path), channel=channel)
-        else:
-            self._writer = can.Logger(str(self.path))
-        self._file = getattr(self._writer, "file", None)
-        self._flush = self.path.suffix.lower() in (".log", ".asc", ".trc", ".csv", ".txt")
-        self.worker = BoundedWorker("bus-log", self._writer.on_message_received, maxsize=200_000,
-                                    batch=self._write)
+        self.capacity = capacity
+        self._child = SharedChild("buslog", capacity * FRAME.size,
+                                  {"path": str(self.path), "channel": channel, "capacity": capacity, "period": 0.02})
+        self._mem, self._slots = self._child.mem, self._child.slots
+        self.offered = 0
+        self.dropped = 0
+        self._stored = 0
+        if wait:
+            self.started()
 
-    def _write(self, msgs: list) -> None:
-        for m in msgs:
-            self._writer.on_message_received(m)
-        if self._flush and self._file is not None:
-            self._file.flush()
+    def started(self) -> "BusLog":
+        self._child.started()
+        return self
 
-    def offer(self, msg: can.Message) -> None:
-        self.worker.offer(msg)
+    def offer(self, msg: can.Message) -> bool:
+        self.offered += 1
+        i = self._stored
+        if i - self._slots[FRAMES_WRITTEN] >= self.capacity:
+            self.dropped += 1
+            return False
+        data = bytes(msg.data or b"")
+        FRAME.pack_into(self._mem, HEADER_BYTES + FRAME.size * (i % self.capacity), msg.timestamp,
+                        msg.arbitration_id, frame_flags(msg), msg.dlc, len(data), data)
+        self._stored = i + 1
+        self._slots[FRAMES_STORED] = i + 1       # after the frame: the writer takes it from here
+        return True
+
+    @property
+    def errors(self) -> int:
+        return self._child.errors()
+
+    @property
+    def last_error(self) -> str | None:
+        return self._child.last_error()
+
+    def writer_alive(self) -> bool:
+        return self._child.alive()
 
     def close(self) -> dict:
-        drained = self.worker.close()
-        self._writer.stop()
-        st = self.worker.stats()
-        st["frames_written"] = st.pop("handled")
+        end = self._child.close()
+        st = {"offered": self.offered, "dropped": self.dropped, "errors": self.errors,
+              "last_error": self.last_error}
+        if end is None:
+            st["errors"] += 1
+            st["last_error"] = st["last_error"] or f"the bus-log writer process ended early (exit {self._child.p.returncode})"
+        st["frames_written"] = (end or {}).get("frames_written", 0)
         st["file"] = self.path.name
-        st["complete"] = drained and st["dropped"] == 0 and st["errors"] == 0
+        st["complete"] = end is not None and st["dropped"] == 0 and st["errors"] == 0 \
+            and st["frames_written"] == self._stored
         return st
 
 
 class TappedBus:
     """The bus as the drivers see it, with every frame also offered to `log`, once each.
 
-    Sent frames are logged with the time taken just before `send()`; a frame the interface loops back
-    to its sender (udp_multicast does) is recognised by its identifier and bytes, dropped, and never
-    logged twice. Timestamps in the log never go backwards (a receive timestamp from the interface
-    that is older than the last logged frame is raised to it), so `can.player` replays it in order.
+    Sent frames are logged with the time taken just before `send()`. On an interface that loops frames
+    back to their sender (udp_multicast; `echoes`, detected by drivers.bus.interface_echoes) a
+    received frame equal to one sent and not yet echoed is that echo: dropped, never logged twice,
+    never seen by a backend as a second master. On any other interface every received frame is
+    real, even if it is byte for byte one sent before (a replay), and is kept. Timestamps in the
+    log never go backwards (a receive timestamp from the interface that is older than the last
+    logged frame is raised to it), so `can.player` replays it in order.
     """
 
-    def __init__(self, bus: can.BusABC, log: BusLog | None):
+    def __init__(self, bus: can.BusABC, log: BusLog | None, echoes: bool | None = None):
         self._bus = bus
         self._log = log
+        self.echoes = interface_echoes(bus) if echoes is None else echoes
         self._sent: dict[tuple[int, bytes], int] = {}   # frames sent whose loop-back may still come
         self._t_last = 0.0
         self.own_echoes = 0
@@ -79,10 +115,11 @@ class TappedBus:
         msg.timestamp = self._stamp(time.time())
         msg.is_rx = False
         self._bus.send(msg, timeout)
-        key = (msg.arbitration_id, bytes(msg.data))
-        if len(self._sent) > 1024:            # an interface that does not loop back: forget old ones
-            self._sent.clear()
-        self._sent[key] = self._sent.get(key, 0) + 1
+        if self.echoes:
+            key = (msg.arbitration_id, bytes(msg.data))
+            if len(self._sent) > 1024:        # echoes lost on the way: forget old ones
+                self._sent.clear()
+            self._sent[key] = self._sent.get(key, 0) + 1
         if self._log is not None:
             self._log.offer(msg)
 
@@ -92,7 +129,7 @@ class TappedBus:
             if msg is None:
                 return None
             key = (msg.arbitration_id, bytes(msg.data))
-            n = self._sent.get(key)
+            n = self._sent.get(key) if self.echoes else None
             if n:
                 if n == 1:
                     del self._sent[key]
@@ -119,82 +156,91 @@ class TappedBus:
 
 
 class CsvStream:
-    """timeseries.csv and timing.csv written while the run goes, from their own thread.
+    """timeseries.csv and timing.csv, written while the run goes by a process of its own
+    (runtime/recording_writer.py) from the loop's own arrays, which `start()` moves into shared memory.
 
-    Every `period` s the rows completed since the last write are appended and flushed (a kill -9
-    loses at most that much). Timing rows trail by `timing_lag` cycles, because a cycle's
-    command->answer latency is filled in when the answer arrives. A failed write sets
-    `proc.recording_error`, which the safety supervisor turns into a safe stop.
+    Here, a thread only hands the writer the number of complete rows every `period` s and watches for
+    failures; the loop does nothing but fill its rows. Timing rows trail by `timing_lag` cycles,
+    because a cycle's command->answer latency is filled in when the answer arrives. A kill -9 of this
+    process loses no completed row: the writer sees its stdin close and writes them all. A failed write
+    sets `proc.recording_error`, which the safety supervisor turns into a safe stop.
     """
 
-    def __init__(self, run_dir: Path, columns, timing_columns, period: float = 0.25, timing_lag: int = 50):
-        """Opens both files and writes their headers (raises OSError where it cannot); `start(proc)`."""
+    def __init__(self, run_dir: Path, columns, timing_columns, n_rows: int, period: float = 0.1,
+                 timing_lag: int = 50, wait: bool = True):
+        """Starts the writer, which opens both files and writes their headers (raises OSError where it
+        cannot; with `wait` false, `started()` does); `start(proc)` then streams `proc.rows` /
+        `proc.timing` (`n_rows` rows each)."""
         self.proc, self.period, self.lag = None, period, timing_lag
-        self._files = []
-        self._written = [0, 0]
+        self.n_rows, self.widths = n_rows, (len(columns), len(timing_columns))
+        self._size = n_rows * 8 * sum(self.widths)
+        self._child = SharedChild("csv", self._size, {
+            "run_dir": str(run_dir), "columns": list(columns), "timing_columns": list(timing_columns),
+            "n_rows": n_rows, "timing_lag": timing_lag, "period": period})
         self.error: str | None = None
-        for name, cols in (("timeseries.csv", columns), ("timing.csv", timing_columns)):
-            f = open(Path(run_dir) / name, "w", newline="")
-            csv.writer(f).writerow(cols)
-            f.flush()
-            self._files.append(f)
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, name="csv", daemon=True)
+        if wait:
+            self.started()
+
+    def started(self) -> "CsvStream":
+        self._child.started()
+        return self
 
     def start(self, proc, bus_log: "BusLog | None" = None) -> "CsvStream":
-        """Stream `proc.rows` / `proc.timing` up to `proc.cycles` from now on; a failing `bus_log`
-        writer is reported the same way as a failing CSV write."""
+        """Stream `proc.rows` / `proc.timing` up to `proc.cycles` from now on (their values move into the
+        shared memory; the arrays keep their shapes); a failing `bus_log` is reported the same way."""
+        self.started()
+        n, (w0, w1) = self.n_rows, self.widths
+        if proc.rows.shape != (n, w0) or proc.timing.shape != (n, w1):
+            raise ValueError(f"CsvStream for {n} rows of {w0} + {w1} columns, given {proc.rows.shape} + {proc.timing.shape}")
+        buf = memoryview(self._child.mem)[HEADER_BYTES:HEADER_BYTES + self._size]
+        rows = np.ndarray((n, w0), dtype=np.float64, buffer=buf[:n * w0 * 8])
+        timing = np.ndarray((n, w1), dtype=np.float64, buffer=buf[n * w0 * 8:])
+        rows[:], timing[:] = proc.rows, proc.timing
+        proc.rows, proc.timing = rows, timing
         self.proc, self._bus_log = proc, bus_log
         self._thread.start()
         return self
 
-    def _write(self, final: bool) -> None:
-        done = self.proc.cycles                       # rows 0..done-1 are complete
-        for j, (f, arr) in enumerate(zip(self._files, (self.proc.rows, self.proc.timing))):
-            end = done if final or j == 0 else max(0, done - self.lag)
-            start = self._written[j]
-            if end <= start:
-                continue
-            csv.writer(f).writerows(arr[start:end].tolist())
-            f.flush()
-            self._written[j] = end
+    def _check(self) -> None:
+        proc = self.proc
+        self._child.slots[CYCLES] = proc.cycles
+        if proc.recording_error is not None:
+            return
+        if self._child.errors():
+            self.error = self._child.last_error()
+            proc.recording_error = f"writing the CSVs: {self.error}"
+        elif not self._child.alive():
+            self.error = f"the CSV writer process ended early (exit {self._child.p.returncode})"
+            proc.recording_error = self.error
+        log = self._bus_log
+        if log is not None and proc.recording_error is None:
+            if log.errors or log.dropped:
+                proc.recording_error = (f"writing bus.log: {log.errors} write error(s), {log.dropped} frame(s) "
+                                        f"dropped ({log.last_error or 'shared ring full'})")
+            elif not log.writer_alive():
+                proc.recording_error = "writing bus.log: the writer process ended early"
 
     def _run(self) -> None:
         from runtime.realtime import background_thread
         background_thread()
         while not self._done.wait(self.period):
-            try:
-                self._write(final=False)
-            except (OSError, ValueError) as exc:
-                self._fail(exc)
-                return
-            w = self._bus_log.worker if self._bus_log is not None else None
-            if w is not None and (w.errors or w.dropped) and self.proc.recording_error is None:
-                self.proc.recording_error = (f"writing bus.log: {w.errors} write error(s), {w.dropped} frame(s) "
-                                             f"dropped ({w.last_error or 'queue full'})")
-
-    def _fail(self, exc: Exception) -> None:
-        self.error = f"{type(exc).__name__}: {exc}"
-        self.proc.recording_error = f"writing the CSVs: {self.error}"
+            self._check()
 
     def close(self) -> dict:
         """Write what is left and close; returns {"rows": ..., "complete": ..., "error": ...}."""
         self._done.set()
         if self.proc is None:
-            for f in self._files:
-                f.close()
+            self._child.close()
             return {"rows": 0, "timing_rows": 0, "complete": False, "error": "never started"}
         self._thread.join(10)
-        if self.error is None:
-            try:
-                self._write(final=True)
-            except (OSError, ValueError) as exc:
-                self._fail(exc)
-        for f in self._files:
-            try:
-                f.close()
-            except OSError as exc:
-                if self.error is None:
-                    self._fail(exc)
-        return {"rows": self._written[0], "timing_rows": self._written[1],
-                "complete": self.error is None and self._written[0] == self.proc.cycles, "error": self.error}
+        self._child.slots[CYCLES] = self.proc.cycles
+        end = self._child.close()
+        if self._child.errors():
+            self.error = self._child.last_error()
+        elif end is None:
+            self.error = self.error or f"the CSV writer process ended early (exit {self._child.p.returncode})"
+        end = end or {"rows": self._child.slots[ROWS_WRITTEN], "timing_rows": self._child.slots[TIMING_WRITTEN]}
+        return {"rows": end["rows"], "timing_rows": end["timing_rows"],
+                "complete": self.error is None and end["rows"] == self.proc.cycles, "error": self.error}

@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 from array import array
 import json
+import math
+import secrets
 import select
 import struct
 import subprocess
@@ -55,6 +57,38 @@ PUBLISHED = ("telemetry", "timing", "events", "rig/state")
 ROW_WIDTH = len(TELEMETRY_COLUMNS)
 
 
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def invalid_sample(kind: str, payload) -> str | None:
+    """Why a received telemetry message is not one this project publishes (None: it is). Viewers
+    count and drop the rest: any local Zenoh peer can put on the key (docs/telemetry.md)."""
+    if not isinstance(payload, dict):
+        return f"{kind}: not a JSON object"
+    if kind == "telemetry":
+        if payload.get("v") != SCHEMA_VERSION or payload.get("columns") != list(TELEMETRY_COLUMNS):
+            return "telemetry: unknown version or columns"
+        rows = payload.get("rows")
+        if not isinstance(rows, list) or not rows or len(rows) > MAX_ROWS_PER_MESSAGE:
+            return f"telemetry: rows must be a list of 1 to {MAX_ROWS_PER_MESSAGE}"
+        last = -1
+        for r in rows:
+            if not (isinstance(r, list) and len(r) == ROW_WIDTH and isinstance(r[0], int) and not isinstance(r[0], bool)
+                    and r[0] > last and isinstance(r[-1], bool) and all(_number(v) for v in r[1:-1])):
+                return "telemetry: a row is not [cycle (increasing), finite numbers..., saturated]"
+            last = r[0]
+        return None
+    if kind in ("timing", "status") and not isinstance(payload.get("process"), str):
+        return f"{kind}: no process"
+    if kind == "events" and not all(isinstance(payload.get(k), str) for k in ("process", "kind", "text")):
+        return "events: process, kind and text must be strings"
+    if kind == "rig/state" and not (all(_number(payload.get(k)) for k in ("t", "trolley_position", "sway_angle"))
+                                    and all(isinstance(payload.get(k), str) for k in ("drive_state", "fault_code"))):
+        return "rig/state: t, trolley_position, sway_angle must be finite numbers, drive_state and fault_code strings"
+    return None
+
+
 def _json_frame(name: str, obj) -> bytes:
     body = name.encode() + b"\t" + json.dumps(obj, default=str).encode()
     return b"J" + struct.pack("<I", len(body)) + body
@@ -68,6 +102,8 @@ class Telemetry:
     def __init__(self, cfg: TelemetryConfig, process: str, listen: str, status, status_key: str, warn=None,
                  start_timeout_s: float = 20.0):
         self.cfg, self.process = cfg, process
+        # in every message: viewers tell this process's messages from another publisher's on the key
+        self.run_id = secrets.token_hex(6)
         self._status = status
         self.error: str | None = None
         self.messages = 0
@@ -86,7 +122,8 @@ class Telemetry:
             raise ConfigError(f"telemetry.config_file {cfg.config_file!r}: no such file")
         child = subprocess.Popen([sys.executable, "-m", "runtime.telemetry_publisher"], stdin=subprocess.PIPE,
                                  stdout=subprocess.PIPE)
-        header = {"cfg": dataclasses.asdict(cfg), "process": process, "listen": listen, "status_key": status_key}
+        header = {"cfg": dataclasses.asdict(cfg), "process": process, "listen": listen, "status_key": status_key,
+                  "run": self.run_id}
         answer = b""
         try:
             child.stdin.write(json.dumps(header).encode() + b"\n")
@@ -112,7 +149,8 @@ class Telemetry:
         self.worker.offer((0, k, row, saturated))
 
     def event(self, kind: str, text: str, **extra) -> None:
-        self.worker.offer((1, {"t_wall": time.time(), "process": self.process, "kind": kind, "text": text, **extra}))
+        self.worker.offer((1, {"t_wall": time.time(), "process": self.process, "run": self.run_id, "kind": kind,
+                               "text": text, **extra}))
 
     def timing(self, figures) -> None:
         """`figures`: a dict, or a callable returning one (evaluated in the worker thread)."""
@@ -141,9 +179,9 @@ class Telemetry:
                 frames.append(_json_frame("events", it[1]))
             elif kind == 2:
                 fig = it[1]() if callable(it[1]) else it[1]     # computed here, off the cycle
-                frames.append(_json_frame("timing", {"process": self.process, **fig}))
+                frames.append(_json_frame("timing", {"process": self.process, "run": self.run_id, **fig}))
             else:
-                frames.append(_json_frame("rig/state", it[1]))
+                frames.append(_json_frame("rig/state", {"run": self.run_id, **it[1]}))
         n_msgs = len(frames) + -(-n_rows // MAX_ROWS_PER_MESSAGE)
         if n_rows:
             data = rows.tobytes()
@@ -152,7 +190,7 @@ class Telemetry:
         if now - self._last_status >= STATUS_PERIOD_S:
             self._last_status = now
             try:
-                frames.append(_json_frame("status", {"process": self.process, **self._status()}))
+                frames.append(_json_frame("status", {"process": self.process, "run": self.run_id, **self._status()}))
             except Exception as exc:
                 self.error = f"status: {type(exc).__name__}: {exc}"
         try:

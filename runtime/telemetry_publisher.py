@@ -67,7 +67,7 @@ def main() -> int:
             rows = [[int(flat[i]), *flat[i + 1:i + ROW_WIDTH - 1], bool(flat[i + ROW_WIDTH - 1])]
                     for i in range(0, len(flat), ROW_WIDTH)]
             for j in range(0, len(rows), MAX_ROWS_PER_MESSAGE):
-                _put(tele, json.dumps({"v": SCHEMA_VERSION, "columns": TELEMETRY_COLUMNS,
+                _put(tele, json.dumps({"v": SCHEMA_VERSION, "run": header["run"], "columns": TELEMETRY_COLUMNS,
                                        "rows": rows[j:j + MAX_ROWS_PER_MESSAGE]}))
             continue
         name, _, payload = body.partition(b"\t")

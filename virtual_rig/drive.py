@@ -24,6 +24,11 @@ at the current limit) to bring the crank to rest, then engages the **holding bra
 crank rate falls below `brake_rate` or after `quick_stop_time_s`, whichever is first (a real servo
 drive's quick-stop/fault reaction, then its brake output). The brake is released on the next ENABLE.
 A drive that starts up is braked.
+
+The emulated CiA 402 drive (virtual_rig/cia402_node.py) drives this power stage through
+`enable_torque`, `ramp_stop` and `power_off` instead: its stop is the reaction its object
+dictionary configures (a deceleration ramp tracked by a PI speed loop, or coasting), not the
+protocol v1 ramp-and-brake above.
 """
 from __future__ import annotations
 
@@ -35,6 +40,30 @@ from drivers.protocol_v1.codec import DriveFlags, EncoderStatus, FaultCode, RigS
 
 
 @dataclass(frozen=True)
+class EmulatedCia402Config:
+    """[drive.cia402]: how the emulated CiA 402 drive behaves where real drives differ, so a
+    controller configuration can be tried against the drive a lab has before it is powered."""
+    holding_brake: bool = False         # disable voltage engages a brake; without one the axis coasts
+    fixed_mapping: bool = False         # RPDO1/TPDO1 mappings read-only (0x1600/0x1A00 abort 0x06010002)
+    fixed_tpdo_torque: bool = False     # with fixed_mapping: TPDO1 carries torque actual 0x6077, not current 0x6078
+    modes: str = "cst+pt"               # supported drive modes (0x6502): "cst+pt", "cst", "pt"
+    rated_torque_mNm: int = 0           # motor rated torque 0x6076 [mN m]; 0: K_t * rated current, as it should be
+    requires_interpolation_period: bool = False   # cyclic synchronous torque faults (EMCY 0x6320) at enable
+                                                  # unless 0x60C2 was written
+    rpdo_timeout_ms: float = 0.0        # > 0: also fault when no RPDO came for this long (some drives have one);
+                                        # 0: only the consumer heartbeat (0x1016) watches the master
+
+    def __post_init__(self) -> None:
+        require(self.modes in ("cst+pt", "cst", "pt"), "drive.cia402.modes", self.modes, "must be cst+pt, cst or pt")
+        require(isinstance(self.rated_torque_mNm, int) and 0 <= self.rated_torque_mNm < 2**32,
+                "drive.cia402.rated_torque_mNm", self.rated_torque_mNm, "must be 0 (K_t * rated current) or a uint32")
+        require(math.isfinite(self.rpdo_timeout_ms) and self.rpdo_timeout_ms >= 0, "drive.cia402.rpdo_timeout_ms",
+                self.rpdo_timeout_ms, "must be >= 0 ms (0: off)")
+        require(not self.fixed_tpdo_torque or self.fixed_mapping, "drive.cia402.fixed_tpdo_torque",
+                self.fixed_tpdo_torque, "needs fixed_mapping = true")
+
+
+@dataclass(frozen=True)
 class DriveConfig:
     current_limit: float = 30.0       # drive's own limit [A] (int16 mA on the bus)
     watchdog_ms: float = 20.0         # real-time mode only
@@ -43,16 +72,22 @@ class DriveConfig:
     quick_stop_gain: float = 50.0     # [A per rad/s of crank rate]
     quick_stop_time_s: float = 0.3    # the brake engages at the latest this long after leaving ENABLED
     brake_rate: float = 0.02          # [rad/s] crank rate below which the brake engages
+    # CiA 402 deceleration ramps (virtual_rig/cia402_node.py): the drive's speed loop tracks the ramp
+    ramp_speed_gain: float = 200.0    # [A per rad/s of crank rate error]
+    ramp_speed_ti: float = 0.02       # [s] integral time of that loop
+    cia402: EmulatedCia402Config = EmulatedCia402Config()
 
     def __post_init__(self) -> None:
         for name in ("current_limit", "watchdog_ms", "travel_limit_margin", "quick_stop_gain", "quick_stop_time_s",
-                     "brake_rate"):
+                     "brake_rate", "ramp_speed_gain", "ramp_speed_ti"):
             v = getattr(self, name)
             require(isinstance(v, (int, float)) and math.isfinite(v), f"drive.{name}", v, "must be a finite number")
         require(self.quick_stop_gain >= 0, "drive.quick_stop_gain", self.quick_stop_gain, "must be >= 0 A s/rad")
         require(0 < self.quick_stop_time_s <= 5.0, "drive.quick_stop_time_s", self.quick_stop_time_s,
                 "must be in (0, 5] s")
         require(self.brake_rate > 0, "drive.brake_rate", self.brake_rate, "must be > 0 rad/s")
+        require(self.ramp_speed_gain > 0 and self.ramp_speed_ti > 0, "drive.ramp_speed_gain/ramp_speed_ti",
+                (self.ramp_speed_gain, self.ramp_speed_ti), "must be > 0")
         require(0 < self.current_limit <= 32.767, "drive current_limit", self.current_limit, "must be in (0, 32.767] A")
         require(0 < self.watchdog_ms <= 10_000, "watchdog_ms", self.watchdog_ms,
                 "must be in (0, 10000] ms (a watchdog that never trips is no watchdog)")
@@ -80,6 +115,12 @@ class DriveModel:
         self.armed = False           # the last valid DRIVE_CMD had no ENABLE: the next ENABLE may enable
         self.brake = True            # holding brake engaged (at start-up, and after each quick-stop ramp)
         self.ramp_time: float | None = None   # [s] into the quick-stop ramp, None when not ramping
+        self.watchdog_on = True      # the CiA 402 drive watches its master through the consumer heartbeat instead
+        self.reaction: str | None = None     # CiA 402 only: "ramp" (tracking a deceleration), "coast"; None: v1
+        self.ramp_decel = 0.0        # [rad/s^2] of the crank
+        self.ramp_v0: float | None = None   # crank rate when the ramp began [rad/s]
+        self.ramp_integral = 0.0
+        self.ramp_done = False       # the ramp reached zero speed (or its time bound)
 
     def on_command(self, current: float, flags: int, counter: int, now: float) -> None:
         """A valid DRIVE_CMD arrived at time `now` [s]."""
@@ -111,8 +152,44 @@ class DriveModel:
         if code == FaultCode.WATCHDOG:
             self.watchdog_tripped = True
 
+    # -- the CiA 402 drive's power stage ---------------------------------------------
+    def enable_torque(self, current: float, now: float) -> None:
+        """Follow `current` [A] (OPERATION ENABLED)."""
+        self.state, self.reaction, self.ever_enabled, self.armed = RigState.ENABLED, None, True, False
+        self.current_cmd, self.last_cmd_time = current, now
+
+    def ramp_stop(self, decel: float) -> None:
+        """Decelerate the crank at `decel` [rad/s^2] to rest, then hold it there (speed loop at zero)."""
+        if self.state == RigState.ENABLED:
+            self.state = RigState.DISABLED
+        if self.reaction != "ramp":
+            self.reaction, self.ramp_v0, self.ramp_integral, self.ramp_time, self.ramp_done = "ramp", None, 0.0, 0.0, False
+        self.ramp_decel = decel
+        self.current_cmd = 0.0
+
+    def power_off(self, brake: bool) -> None:
+        """Power stage off: the axis coasts, or the holding brake engages where the drive has one."""
+        if self.state == RigState.ENABLED:
+            self.state = RigState.DISABLED
+        self.reaction, self.current_cmd, self.ramp_time = (None if brake else "coast"), 0.0, None
+        self.brake = brake
+
+    def _ramp_current(self, crank_rate: float, dt: float) -> float:
+        if self.ramp_v0 is None:
+            self.ramp_v0, self.ramp_time = crank_rate, 0.0
+        v0, a = self.ramp_v0, self.ramp_decel
+        left = max(0.0, abs(v0) - a * self.ramp_time)
+        v_ref = math.copysign(left, v0)
+        err = v_ref - crank_rate
+        self.ramp_integral += err * dt
+        if left == 0.0 and (abs(crank_rate) < self.cfg.brake_rate
+                            or self.ramp_time > abs(v0) / a + self.cfg.quick_stop_time_s):
+            self.ramp_done = True
+        self.ramp_time += dt
+        return self.cfg.ramp_speed_gain * (err + self.ramp_integral / self.cfg.ramp_speed_ti)
+
     def check_watchdog(self, now: float) -> None:
-        if self.state == RigState.ENABLED and self.last_cmd_time is not None \
+        if self.watchdog_on and self.state == RigState.ENABLED and self.last_cmd_time is not None \
                 and (now - self.last_cmd_time) * 1000.0 > self.cfg.watchdog_ms:
             self.fault(FaultCode.WATCHDOG)
 
@@ -125,6 +202,11 @@ class DriveModel:
         if self.state == RigState.ENABLED:
             self.brake, self.ramp_time = False, None
             i = self.current_cmd
+        elif self.reaction == "coast":
+            i = 0.0
+        elif self.reaction == "ramp":
+            self.brake = False
+            i = self._ramp_current(crank_rate, dt)
         elif self.brake:
             i = 0.0
         else:

@@ -4,17 +4,19 @@ Wires the pure plant, sensors and drive model to the bus through the nodes `[dev
 (virtual_rig/nodes.py: protocol v1, or a CiA 402 drive and a DBC-described PSD camera); nothing
 physical is computed here.
 Lockstep mode: the plant advances exactly one control period per drive command (per SYNC where
-[device.sync] is on) while the drive stays ENABLED, and answers at once (the sway sensor's frame,
-then the drive's), so runs are deterministic.
+[device.sync] is on) while the drive stays ENABLED (or a CiA 402 drive's stop ramp runs), and
+answers at once (the sway sensor's frame, then the drive's), so runs are deterministic.
 Real-time mode: the plant follows the wall clock in fixed steps of the encoder period (with SYNC,
 up to each SYNC's arrival too). Scenario times (disturbance start) count from the first ENABLE.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import signal
 import statistics
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -24,7 +26,7 @@ import can
 from controller.errors import require
 from drivers.bus import ReceiveErrors
 from drivers.protocol_v1.codec import FaultCode, RigState
-from runtime.realtime import apply_realtime, restore_realtime, wait_until
+from runtime.realtime import apply_realtime, demote, restore_realtime, wait_until
 from virtual_rig.config import RigProcessConfig
 from virtual_rig.drive import DriveModel
 from virtual_rig.plant import CranePlant
@@ -33,6 +35,8 @@ from virtual_rig.sensors import PsdCamera
 
 
 STEP_COST_SAMPLES = 4096
+# this far behind its clock the rig cannot keep real time here (an emulating VM): it leaves SCHED_FIFO
+BEHIND_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,7 @@ class RigProcess:
         self.sync_id = exp.device.sync.cob_id
         self.stop_requested = False
         self.steps = 0
+        self.ramp_steps = 0                 # lockstep: plant steps of a CiA 402 stop ramp (after the run)
         self.overruns = 0
         self.syncs = 0
         # the cost of the last STEP_COST_SAMPLES plant steps only: a long run must not grow (locked) memory
@@ -79,6 +84,7 @@ class RigProcess:
         self.last_flags: int | None = None    # DriveFlags of the last command applied
         self.state_at_exit: str | None = None
         self.realtime_report: list[str] = []
+        self._rt = None                     # the real-time set-up, while the run has one
         self.telemetry = None               # runtime.telemetry.Telemetry, set by serve()
         self.nodes = make_nodes(self)       # what [device] names: the rig emulates it
         self._route = {i: n for n in self.nodes for i in n.rx_ids}
@@ -168,7 +174,9 @@ class RigProcess:
         self.camera.prime(self.plant.state.theta)
         self.camera.update(0.0, self.plant.state.theta)
         self._periodic(time.monotonic())
-        rt = None if self.run_cfg.lockstep else apply_realtime(self.exp.realtime)
+        rt_cfg = dataclasses.replace(self.exp.realtime, sched_priority=self.exp.realtime.rig_sched_priority)
+        rt = None if self.run_cfg.lockstep else apply_realtime(rt_cfg)
+        self._rt = rt
         self.realtime_report = rt.report if rt else []
         t_start = time.monotonic()
         try:
@@ -192,7 +200,10 @@ class RigProcess:
         """One control period: the plant advances only while the drive was ENABLED before and after
         the command (the enabling commands themselves do not step), then the answer goes out."""
         new = None
-        if was_enabled and self.drive.state == RigState.ENABLED:
+        d = self.drive
+        ramping = d.reaction == "ramp" and not d.ramp_done      # a CiA 402 stop ramp runs on SYNCs too
+        if (was_enabled and d.state == RigState.ENABLED) or ramping:
+            self.ramp_steps += not (was_enabled and d.state == RigState.ENABLED)
             self._step_plant(self.exp.dt)
             new = self.camera.update(self.plant.state.t, self.plant.state.theta)
         self._status_if_changed()
@@ -258,11 +269,10 @@ class RigProcess:
                 return
             if now - deadline > period:
                 self.overruns += 1
-            for _ in range(2000):                       # drain, bounded so a flood cannot stall us
-                msg = self._rx.recv(0.0)
-                if msg is None:
-                    break
-                self._take(msg, time.monotonic())
+                if now - deadline > BEHIND_S and self._rt is not None and \
+                        demote(self._rt, f"the rig ran {(now - deadline) * 1e3:.0f} ms behind its clock"):
+                    print(f"warning: {self._rt.warnings[-1]}", file=sys.stderr, flush=True)
+            self._drain(period)
             self.drive.check_watchdog(now)
             if self.sync_on:
                 self._advance_to(now)
@@ -281,6 +291,21 @@ class RigProcess:
                 self._publish_state()
                 next_status += self.run_cfg.status_period_s
             k += 1
+
+    def _drain(self, period: float) -> None:
+        """The frames that came meanwhile, bounded so a flood cannot stall the loop. The nodes' own
+        timers (heartbeat, a camera on its own clock) run on through a backlog, as a real device's
+        do: a rig behind its clock answered every SYNC but sent its heartbeat once in 2 s."""
+        t_timers = time.monotonic()
+        for _ in range(2000):
+            msg = self._rx.recv(0.0)
+            if msg is None:
+                break
+            t = time.monotonic()
+            self._take(msg, t)
+            if t - t_timers >= period:
+                self._periodic(t)
+                t_timers = t
 
     def _take(self, msg: can.Message, t: float) -> None:
         """Real time: one received frame; a SYNC advances the plant to now, applies the pending
@@ -309,7 +334,7 @@ class RigProcess:
             "mode": "lockstep" if self.run_cfg.lockstep else "realtime",
             "sync": self.sync_on, "syncs": self.syncs,
             "wall_s": round(wall, 3),
-            "plant_steps": self.steps,
+            "plant_steps": self.steps, "ramp_steps": self.ramp_steps,
             "encoder_frames": self.encoder_frames,
             "encoder_rate_hz": round(self.encoder_frames / wall, 2) if wall > 0 else 0.0,
             "overruns": self.overruns,

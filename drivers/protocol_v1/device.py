@@ -39,6 +39,7 @@ class ProtocolV1Device(Device):
         self.cfg, self.port = p, port
         self.codec = Codec(p, role="controller")
         self.rx_ids = frozenset({p.encoder_id, p.psd_angle_id, p.rig_status_id, p.drive_cmd_id})
+        self.master_ids = frozenset({p.drive_cmd_id})
         self.rad_per_count = rad_per_count(exp.encoder.counts_per_rev, exp.encoder.gear_ratio)
         # in lockstep the rig sends one ENCODER per control period
         self._crank = Sample(period=exp.dt if lockstep else 1.0 / exp.encoder.rate_hz)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from controller.errors import ConfigError
 from drivers.bus import add_bus_options, bus_argv, bus_config_from_args, resolve
+from hil.commands.common import output_dir, output_file, rate_hz
 from hil.offline.bench import run_bench, stages, summary_table
 
 
@@ -21,14 +22,15 @@ def add_subparser(sub) -> None:
 
 def run(args) -> int:
     try:
-        rates = [float(x) for x in args.rates.split(",")]
+        rates = [rate_hz(x) for x in args.rates.split(",")]
     except ValueError:
-        raise ConfigError(f"--rates {args.rates!r}: expected numbers separated by commas") from None
-    if args.seconds < 6.0:
-        raise ConfigError(f"--seconds {args.seconds}: must be >= 6 (the controller's run covers the travel phase)")
+        raise ConfigError(f"--rates {args.rates!r}: expected rates in [100, 10000] Hz separated by commas") from None
+    if not 6.0 <= args.seconds <= 3600.0:       # also false for NaN
+        raise ConfigError(f"--seconds {args.seconds}: must be in [6, 3600] (the controller's run covers the travel phase)")
     kw = resolve(bus_config_from_args(args))
     path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    output_dir(str(path.parent), "--json")
+    output_file(args.json, "--json")
     progress = Progress(stages(args.seconds, rates))
     try:
         res = run_bench(bus_argv(kw), kw, args.seconds, rates, out=progress.stage)

@@ -62,3 +62,59 @@ def telemetry_overrides(args) -> dict:
     if getattr(args, "no_telemetry", False):
         t["enabled"] = False
     return {"telemetry": t} if t else {}
+
+
+# -- bounded numbers on the command line: argparse turns a ValueError here into "argument --x:
+#    invalid ... value" and exit 2 (a NaN, a negative or an absurd value never reaches the run)
+
+def bounded(kind, lo, hi, what: str):
+    def parse(text: str):
+        v = kind(text)
+        if not (lo <= v <= hi):                   # also false for NaN
+            raise ValueError(text)
+        return v
+    parse.__name__ = what                          # argparse names the type in its message
+    return parse
+
+
+seconds = bounded(float, 1e-3, 7 * 86400.0, "duration in s (finite, 0.001 s to 7 days)")
+rate_hz = bounded(float, 100.0, 10000.0, "rate in Hz (100 to 10000)")
+port = bounded(int, 1, 65535, "TCP port (1 to 65535)")
+count = bounded(int, 1, 10_000_000, "count (1 to 10 000 000)")
+
+
+def ip_host(text: str) -> str:
+    """An IP address literal or localhost (a name would be looked up on the network)."""
+    import ipaddress
+    if text != "localhost":
+        ipaddress.ip_address(text)
+    return text
+
+
+ip_host.__name__ = "IP address (e.g. 127.0.0.1)"
+
+
+def output_dir(path: str, what: str):
+    """Create the output folder `path` or say clearly why it cannot be (exit 2, no traceback)."""
+    from pathlib import Path
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{what} {path}: cannot create the folder ({exc.strerror or exc})") from None
+    return p
+
+
+def output_file(path: str, what: str):
+    """Check that file `path` can be written (its folder exists, it is not a folder): exit 2 otherwise."""
+    import os
+    from pathlib import Path
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{what} {path}: is a folder; give a file name")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ConfigError(f"{what} {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise ConfigError(f"{what} {path}: not writable")
+    return p

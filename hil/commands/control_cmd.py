@@ -6,7 +6,8 @@ from pathlib import Path
 from controller.errors import ConfigError
 
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
-from hil.commands.common import case_list, add_config_options, add_telemetry_options, config_from_args, parse_cases
+from hil.commands.common import (case_list, add_config_options, add_telemetry_options, config_from_args, parse_cases,
+                                 rate_hz, seconds)
 from hil.process.control import ControlRunConfig
 from hil.process.session import default_run_dir, make_run_dir, run_control
 
@@ -17,8 +18,8 @@ def add_subparser(sub) -> None:
     add_config_options(p)
     add_telemetry_options(p, "listen")
     p.add_argument("--case", default="5", help=f"control case {case_list()} (default 5)")
-    p.add_argument("--duration", type=float, metavar="S", help="experiment length [s] (default 15, the paper's)")
-    p.add_argument("--rate", type=float, metavar="HZ", help="control rate [Hz] (default 1000)")
+    p.add_argument("--duration", type=seconds, metavar="S", help="experiment length [s] (default 15, the paper's)")
+    p.add_argument("--rate", type=rate_hz, metavar="HZ", help="control rate [Hz] (default 1000)")
     p.add_argument("--lockstep", action="store_true",
                    help="against `hil rig --lockstep`: as fast as the bus allows, bit-identical runs")
     p.add_argument("--fault-reset", action="store_true", help="clear a latched rig FAULT before the run")
@@ -64,6 +65,7 @@ def dry_run_cmd(args) -> int:
 
     from drivers.device import open_devices
     from hil.process.bringup import dry_run
+    from runtime.recording import TappedBus
     over = {"control_rate_hz": args.rate} if args.rate is not None else {}
     exp = config_from_args(args, over)
     bus_cfg = bus_config_from_args(args)
@@ -73,7 +75,7 @@ def dry_run_cmd(args) -> int:
     old = {s: signal.signal(s, lambda n, f: stopped.append(signal.Signals(n).name)) for s in (signal.SIGINT, signal.SIGTERM)}
     print(f"control --dry-run on {describe(kw)}: the drive is never enabled", flush=True)
     try:
-        devices = open_devices(bus, exp)
+        devices = open_devices(TappedBus(bus, None), exp)     # an interface's echoes are not a second master
         return dry_run(exp, devices, args.duration, out=lambda s: print(s, flush=True), stop=lambda: bool(stopped))
     finally:
         for s, h in old.items():

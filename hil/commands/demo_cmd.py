@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 from drivers.bus import add_bus_options, bus_config_from_args, open_bus, resolve
-from hil.commands.common import case_list, add_config_options, add_telemetry_options, config_from_args, parse_cases
+from hil.commands.common import (case_list, add_config_options, add_telemetry_options, config_from_args, output_dir,
+                                 parse_cases)
 from hil.demo import Demo
 
 # The virtual rig is a Python process on a desktop OS: a stall of a few ms (up to ~140 ms on a
@@ -32,5 +32,5 @@ def run(args) -> int:
     cases = parse_cases(args.case)
     kw = resolve(bus_config_from_args(args))
     open_bus(bus_config_from_args(args)).shutdown()   # a bus that cannot open: one clear error, before any child
-    root = Path(args.out) / f"{time.strftime('%Y%m%d-%H%M%S')}-demo"
+    root = output_dir(args.out, "--out") / f"{time.strftime('%Y%m%d-%H%M%S')}-demo"
     return Demo(exp, kw, root, out=lambda s: print(s, flush=True), rig_watchdog_ms=DEMO_RIG_WATCHDOG_MS).run(cases)

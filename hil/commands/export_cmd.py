@@ -22,7 +22,10 @@ def run(args) -> int:
         import mcap  # noqa: F401
     except ImportError:
         raise ConfigError("hil export --mcap needs the mcap package: pip install 'crane-hil[mcap]'") from None
-    path, counts = export_mcap(Path(args.run_dir), Path(args.out) if args.out else None)
+    try:
+        path, counts = export_mcap(Path(args.run_dir), Path(args.out) if args.out else None)
+    except OSError as exc:
+        raise ConfigError(f"cannot write {exc.filename or args.out or 'the MCAP file'}: {exc.strerror or exc}") from None
     print(f"{path}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     print("open it in Foxglove (File > Open local file) or PlotJuggler (its MCAP loader)")
     return 0

@@ -13,16 +13,19 @@ import threading
 import time
 
 from controller.errors import ConfigError
+from hil.commands.common import ip_host, output_file, port
 from hil.commands.watch_cmd import add_zenoh_options, open_zenoh
+from hil.watch import sample_kind
 from runtime.row import row_schema
+from runtime.telemetry import invalid_sample
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
 def add_subparser(sub) -> None:
     p = sub.add_parser("foxglove", help="serve the live telemetry to Foxglove (WebSocket, loopback by default)")
-    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this host only)")
-    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765)")
+    p.add_argument("--host", type=ip_host, default="127.0.0.1", help="address to serve on (default 127.0.0.1: this host only)")
+    p.add_argument("--port", type=port, default=8765, help="WebSocket port (default 8765)")
     p.add_argument("--mcap", metavar="FILE", help="also record what is served to this MCAP file")
     add_zenoh_options(p)
     p.set_defaults(func=run)
@@ -36,6 +39,7 @@ class Bridge:
         self.row = foxglove.Channel("/crane/row", schema=row_schema())
         self._channels: dict[str, object] = {}
         self.counts: dict[str, int] = {}
+        self.malformed = 0                # messages on the key that are not ours: counted, never served
         self._lock = threading.Lock()
 
     def _channel(self, topic: str):
@@ -47,6 +51,9 @@ class Bridge:
     def on_sample(self, key: str, payload: dict) -> None:
         with self._lock:
             sub = key[len(self.prefix):].lstrip("/") if key.startswith(self.prefix) else key
+            if invalid_sample(sample_kind(key), payload) is not None:
+                self.malformed += 1
+                return
             if sub == "telemetry":
                 cols = payload.get("columns") or []
                 for r in payload.get("rows") or []:
@@ -66,6 +73,8 @@ def run(args) -> int:
     if args.host not in LOOPBACK:
         print(f"warning: --host {args.host}: the telemetry is served beyond this host, to anyone who can reach "
               "that address (it carries no commands)", file=sys.stderr, flush=True)
+    if args.mcap:
+        output_file(args.mcap, "--mcap")
     session, cfg, key = open_zenoh(args)
     bridge = Bridge(foxglove, cfg.key(""))
     writer = foxglove.open_mcap(args.mcap, allow_overwrite=True) if args.mcap else None
@@ -74,9 +83,8 @@ def run(args) -> int:
         try:
             payload = json.loads(s.payload.to_bytes())
         except ValueError:
-            return
-        if isinstance(payload, dict):          # anything else on the key is not ours: ignored
-            bridge.on_sample(str(s.key_expr), payload)
+            payload = None                     # not JSON: counted as malformed by the bridge
+        bridge.on_sample(str(s.key_expr), payload)
 
     server = foxglove.start_server(name="crane-hil", host=args.host, port=args.port)
     sub = session.declare_subscriber(key, on_sample)
@@ -97,6 +105,6 @@ def run(args) -> int:
         if writer is not None:
             writer.close()
         signal.signal(signal.SIGTERM, old)
-    print("foxglove: served " + (", ".join(f"{t} {n}" for t, n in sorted(bridge.counts.items())) or "nothing"),
-          flush=True)
+    print("foxglove: served " + (", ".join(f"{t} {n}" for t, n in sorted(bridge.counts.items())) or "nothing")
+          + (f"; dropped {bridge.malformed} malformed messages" if bridge.malformed else ""), flush=True)
     return 0

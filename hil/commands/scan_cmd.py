@@ -5,7 +5,7 @@ import json
 from pathlib import Path
 
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
-from hil.commands.common import add_config_options, config_from_args
+from hil.commands.common import add_config_options, config_from_args, seconds
 
 CRANE_DBC = Path(__file__).resolve().parents[2] / "drivers" / "crane.dbc"
 
@@ -14,7 +14,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("scan", help="listen and list the bus: identifiers, rates, CANopen nodes, DBC-decoded values")
     add_bus_options(p)
     add_config_options(p)
-    p.add_argument("--duration", type=float, default=3.0, metavar="S", help="how long to listen (default 3 s)")
+    p.add_argument("--duration", type=seconds, default=3.0, metavar="S", help="how long to listen (default 3 s)")
     p.add_argument("--dbc", action="append", default=[], metavar="FILE",
                    help="decode with this DBC too (repeatable); [device.dbc] file and crane.dbc are always used")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line at the end")

@@ -3,10 +3,9 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 from controller.cases import PAPER_CASES
-from hil.commands.common import case_list, add_config_options, config_from_args, parse_cases
+from hil.commands.common import case_list, add_config_options, config_from_args, output_dir, parse_cases
 from hil.offline.figures import have_matplotlib, write_case_figures
 from hil.offline.report import table_ii, write_csv
 from hil.offline.simulate import run_offline
@@ -57,8 +56,7 @@ def run(args) -> int:
     if args.findings and not set(PAPER_CASES) <= set(cases):
         print("error: --findings compares the paper's five cases: use --case all", file=sys.stderr)
         return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(args.out, "--out")
     results, data = {}, {}
     for case in cases:
         t0 = time.perf_counter()

@@ -3,16 +3,15 @@ from __future__ import annotations
 
 import sys
 from dataclasses import replace
-from pathlib import Path
 
-from hil.commands.common import add_config_options, case_list, config_from_args, parse_cases
+from hil.commands.common import add_config_options, case_list, config_from_args, count, output_dir, parse_cases
 from hil.offline.sweep import check_supported, distribution_table, run_sweep, write_outputs
 
 
 def add_subparser(sub) -> None:
     p = sub.add_parser("sweep", help="robustness: a case over N perturbed rigs, the distribution of Table II")
     p.add_argument("--case", default="5", help=f"{case_list()} or all (default 5)")
-    p.add_argument("-n", type=int, help="number of scenarios (default [sweep] n, 1000)")
+    p.add_argument("-n", type=count, help="number of scenarios (default [sweep] n, 1000)")
     p.add_argument("--seed", type=int, help="seed of the scenario draws (default [sweep] seed)")
     p.add_argument("--out", default="runs/sweep", help="folder for the CSV, the worst scenarios' TOML and plots")
     add_config_options(p)
@@ -26,7 +25,7 @@ def run(args) -> int:
         exp = replace(exp, sweep=replace(sw, n=args.n if args.n is not None else sw.n,
                                          seed=args.seed if args.seed is not None else sw.seed))
     check_supported(exp)
-    out = Path(args.out)
+    out = output_dir(args.out, "--out")
     for case in parse_cases(args.case):
         bar = _bar(f"case {case}")
         try:

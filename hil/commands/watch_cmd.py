@@ -9,6 +9,7 @@ import time
 from controller.errors import ConfigError
 from runtime.config import TelemetryConfig
 from runtime.telemetry import zenoh_config
+from hil.commands.common import seconds
 from hil.watch import WatchState, flat_lines, raw_line
 
 DEFAULT_CONNECT = f"{TelemetryConfig.listen},{TelemetryConfig.rig_listen}"
@@ -23,7 +24,7 @@ def add_zenoh_options(p) -> None:
     p.add_argument("--zenoh-connect", default=DEFAULT_CONNECT, metavar="ENDPOINTS",
                    help=f"where the processes listen (default {DEFAULT_CONNECT})")
     p.add_argument("--zenoh-listen", default="", metavar="ENDPOINTS", help="also listen here (processes may connect)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--duration", type=seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
 
 
 def open_zenoh(args):
@@ -37,7 +38,13 @@ def open_zenoh(args):
         raise
     except Exception as exc:
         raise ConfigError(f"cannot open a Zenoh session ({exc}); check --zenoh-connect/--zenoh-config") from None
-    return session, cfg, args.key or cfg.key("**")
+    key = args.key or cfg.key("**")
+    try:
+        zenoh.KeyExpr(key)
+    except Exception as exc:
+        session.close()
+        raise ConfigError(f"--key {key!r}: not a Zenoh key expression ({str(exc).split(' at ')[0]})") from None
+    return session, cfg, key
 
 
 def parse_udp(target: str) -> tuple[str, int]:

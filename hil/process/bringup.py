@@ -39,6 +39,13 @@ def dry_run(exp, devices: DeviceSet, duration: float | None, out=print, stop=lam
     out(f"dry-run: devices up ({exp.device.drive} drive, {exp.device.sway_sensor} sway sensor"
         f"{', SYNC 0x%03X' % exp.device.sync.cob_id if exp.device.sync.enabled else ''}); the drive stays "
         "disabled. Move the trolley and the load by hand and check signs and scale.")
+    for d in devices.devices:                           # what start-up found and wrote (CiA 402: plan, mapping)
+        st = d.stats()
+        for line in st.get("startup", []):
+            out(f"dry-run: {d.name} start-up: {line}")
+        for pdo, entries in st.get("mapping", {}).items():
+            out(f"dry-run: {d.name} {pdo} in force: {', '.join(entries)}")
+    warned: set[str] = set()
     period = exp.dt
     t0 = time.monotonic()
     k, next_print, verdict = 0, t0, "no samples yet"
@@ -51,11 +58,17 @@ def dry_run(exp, devices: DeviceSet, duration: float | None, out=print, stop=lam
             r = devices.read(now)
             if r.crank_angle.count and r.sway_angle.count:
                 verdict = sup.check(r, now, running=False) or "ok"
+                if now - t0 > 0.5:
+                    for w in at_rest_warnings(exp, r, lk):
+                        if w not in warned:
+                            warned.add(w)
+                            out(f"dry-run: WARNING {w}")
             else:
-                verdict = "waiting for samples"
+                why = "; ".join(s.rejected_since for s in (r.crank_angle, r.sway_angle) if s.count == 0 and s.rejected_since)
+                verdict = "waiting for samples" + (f": {why}" if why else "")
             if r.drive_state is DriveState.ENABLED:
                 verdict = "THE DRIVE REPORTS ENABLED during a dry run: something else is commanding it"
-            if verdict not in ("ok", "waiting for samples"):
+            if verdict != "ok" and not verdict.startswith("waiting for samples"):
                 objected += 1
                 first = first or (now - t0, verdict)
             if now >= next_print:
@@ -68,6 +81,23 @@ def dry_run(exp, devices: DeviceSet, duration: float | None, out=print, stop=lam
     if first is not None:
         out(f"dry-run: the supervisor objected in {objected} of {k} cycles, first at t={first[0]:.2f} s: {first[1]}")
     return 0 if verdict == "ok" and first is None else 3
+
+
+def at_rest_warnings(exp, r, lk: Linkage) -> list[str]:
+    """Values a rig at rest cannot show: a wrong unit, scale, sign or offset in the TOML."""
+    out = []
+    th = math.degrees(r.sway_angle.value)
+    if abs(th) > 5.0:
+        out.append(f"sway_angle {th:+.2f} deg at rest: a hanging load is within a few degrees; check [device.dbc] "
+                   "unit, offset and sign (or the DBC's factor)" if exp.device.sway_sensor == "dbc" else
+                   f"sway_angle {th:+.2f} deg at rest: a hanging load is within a few degrees; check the sensor's scale")
+    x = lk.position(r.crank_angle.value)
+    s = exp.safety
+    if not s.position_min - 0.05 <= x <= s.position_max + 0.05:
+        out.append(f"trolley_position {x:.3f} m outside the rail [{s.position_min}, {s.position_max}] m: check "
+                   + ("[device.cia402] counts_per_crank_rev, position_offset and position_sign"
+                      if exp.device.drive == "cia402" else "the encoder's counts per revolution and gear ratio"))
+    return out
 
 
 def dry_run_line(t: float, r, lk: Linkage, verdict: str) -> str:
@@ -94,6 +124,7 @@ def scan(bus: can.BusABC, duration: float, dbc_files: list[Path], out=print) -> 
         except Exception as exc:
             out(f"scan: {f}: cannot be loaded ({exc}); decoding without it")
     seen: dict[tuple[int, bool], dict] = {}
+    mux_cache: dict = {}
     errors = 0
     t0 = time.monotonic()
     while time.monotonic() - t0 < duration:
@@ -113,10 +144,15 @@ def scan(bus: can.BusABC, duration: float, dbc_files: list[Path], out=print) -> 
         e["dlcs"].add(len(msg.data))
         e["last"] = bytes(msg.data)
         e["t_last"] = time.monotonic()
+        page = _page(dbs, msg.arbitration_id, msg.is_extended_id, e["last"], mux_cache)
+        if page is not None:                      # a multiplexed DBC message: the last frame of each page
+            e.setdefault("pages", {})[page] = e["last"]
     wall = time.monotonic() - t0
     rows = []
     for (cid, ext), e in sorted(seen.items()):
         name, decoded = _decode(dbs, cid, ext, e["last"])
+        if len(e.get("pages", {})) > 1:
+            decoded = " | ".join(_decode(dbs, cid, ext, d)[1] for _, d in sorted(e["pages"].items()))
         note = _canopen_note(cid, ext, e["last"])
         rows.append({"id": f"0x{cid:08X}" if ext else f"0x{cid:03X}", "frames": e["count"],
                      "rate_hz": round(e["count"] / wall, 1), "dlc": sorted(e["dlcs"]), "last": e["last"].hex(),
@@ -131,6 +167,29 @@ def scan(bus: can.BusABC, duration: float, dbc_files: list[Path], out=print) -> 
     if nodes:
         out("CANopen nodes by heartbeat: " + "; ".join(sorted(nodes.values())))
     return {"wall_s": round(wall, 2), "identifiers": rows, "errors": errors}
+
+
+def _page(dbs, cid: int, ext: bool, data: bytes, cache: dict):
+    """The multiplexer's raw value of a frame of a multiplexed DBC message (None: not one)."""
+    key = (cid, ext)
+    if key not in cache:
+        cache[key] = None
+        for db in dbs:
+            try:
+                m = db.get_message_by_frame_id(cid)
+            except KeyError:
+                continue
+            mux = next((s for s in m.signals if s.is_multiplexer), None)
+            if m.is_extended_frame == ext and mux is not None:
+                cache[key] = (m, mux.name)
+            break
+    if cache[key] is None:
+        return None
+    m, name = cache[key]
+    try:
+        return m.decode(data, decode_choices=False)[name]
+    except Exception:
+        return None
 
 
 def _decode(dbs, cid: int, ext: bool, data: bytes) -> tuple[str, str]:

@@ -122,13 +122,13 @@ class ControlProcess:
         return token
 
     # -- safety supervisor -------------------------------------------------------
-    def _check(self, now: float, running: bool):
+    def _check(self, now: float, running: bool, late: float = 0.0):
         if self.stop_signal:
             raise StopRun(f"stopped by {self.stop_signal}")
         if self.recording_error:
             raise StopRun(f"recording failed: {self.recording_error}")
         r = self._read(now)
-        reason = self.supervisor.check(r, now, running and self.k >= 0)
+        reason = self.supervisor.check(r, now, running and self.k >= 0, late)
         if reason:
             raise StopRun(reason)
         return r
@@ -164,9 +164,11 @@ class ControlProcess:
         """Handle frames until done(reading) or a stop; StopRun(what) after `timeout` s. `keepalive`:
         before the run, let SYNC-sampled nodes be heard (DeviceSet.keepalive)."""
         end = time.monotonic() + timeout
-        while not done(self._read()):
+        while not done(r := self._read()):
             if self.stop_signal:
                 raise StopRun(f"stopped by {self.stop_signal}")
+            if r.alarm:                    # e.g. another node's NMT took the drive out of OPERATIONAL: no answer will come
+                raise StopRun(r.alarm)
             now = time.monotonic()
             if now > end:
                 raise StopRun(what)
@@ -182,8 +184,17 @@ class ControlProcess:
         def missing(r) -> list[str]:
             return [n for n, s in (("crank_angle (encoder)", r.crank_angle), ("sway_angle (PSD camera)", r.sway_angle))
                     if s.count == 0]
+        t_start = time.monotonic()
+
+        def done(r) -> bool:
+            # frames that keep arriving but fail their checks will not pass later: say so at once
+            bad = [f"{n}: {s.rejected_since}" for n, s in (("crank_angle", r.crank_angle), ("sway_angle", r.sway_angle))
+                   if s.count == 0 and s.rejected_since]
+            if bad and time.monotonic() - t_start > 1.0:
+                raise StopRun("no usable samples: " + "; ".join(bad))
+            return not missing(r)
         try:
-            self._poll_until(lambda r: not missing(r), t, "", keepalive=True)
+            self._poll_until(done, t, "", keepalive=True)
         except StopRun as stop:
             if stop.reason:
                 raise
@@ -257,7 +268,7 @@ class ControlProcess:
         while True:                                   # ENABLE with zero current until the drive says so
             now = wait_until(base + j * period, spin)
             dev.poll(now)
-            r = self._check(now, running=False)
+            r = self._check(now, running=False, late=now - (base + j * period))
             if r.drive_state is DriveState.ENABLED:
                 break
             if now > enable_end:
@@ -278,7 +289,7 @@ class ControlProcess:
             if jit > self.window_max_jitter_us:
                 self.window_max_jitter_us = jit
             dev.poll(now)
-            r = self._check(now, running=True)
+            r = self._check(now, running=True, late=now - deadline)
             self._control(k, r)
             end = clock()
             timing[k, 2] = (end - now) * 1e6

@@ -5,9 +5,10 @@ Run folder: bus.log (candump, every frame sent and received), timeseries.csv (CO
 timing.csv (per-cycle wake-up jitter, compute time, command->answer latency), config.toml,
 result.json (result, timing figures, frame statistics, events, Table II metrics).
 
-The CSVs are streamed while the run goes (runtime/recording.py CsvStream: a kill -9 loses at most the
-last quarter second); a folder that cannot be written, or a disk without room for the run, is
-refused before the drive is touched, and a write that fails mid-run stops the run safely.
+The CSVs and bus.log are written while the run goes by processes of their own (runtime/recording.py:
+a kill -9 of this process loses no completed row and no frame); a folder that cannot be written, or a
+disk without room for the run, is refused before the drive is touched, and a write that fails mid-run
+stops the run safely.
 """
 from __future__ import annotations
 
@@ -40,6 +41,22 @@ BYTES_PER_CYCLE = 1200    # timeseries + timing rows and ~4 candump lines, with 
 
 def default_run_dir(case: int, root: Path = Path("runs")) -> Path:
     return root / f"{time.strftime('%Y%m%d-%H%M%S')}-case{case}"
+
+
+RESERVE = "result.json.reserve"     # room kept on the disk for result.json, freed when it is written
+RESERVE_BYTES = 1 << 20
+
+
+def reserve_room(path: Path) -> None:
+    """Allocate RESERVE_BYTES at `path` (really allocated: a full disk later still has room for
+    result.json once this is removed)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        os.posix_fallocate(fd, 0, RESERVE_BYTES)
+    except OSError:
+        os.write(fd, bytes(RESERVE_BYTES))            # a file system without fallocate
+    finally:
+        os.close(fd)
 
 
 def make_run_dir(run_dir: Path, unique: bool, force: bool = False) -> Path:
@@ -168,11 +185,15 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
     try:
         (run_dir / "config.toml").write_text(to_toml(exp))
         (run_dir / "run_info.json").write_text(json.dumps(info, indent=2))
+        reserve_room(run_dir / RESERVE)
     except OSError as exc:
         raise ConfigError(f"run folder {run_dir}: cannot write config.toml / run_info.json ({exc})") from None
     try:
-        csvs = CsvStream(run_dir, COLUMNS, TIMING_COLUMNS)
-        log = BusLog(run_dir / exp.recording.bus_log, channel=channel)
+        # both writer processes start at once (each imports for a while on a slow machine)
+        csvs = CsvStream(run_dir, COLUMNS, TIMING_COLUMNS, exp.n_steps + 1, wait=False)
+        log = BusLog(run_dir / exp.recording.bus_log, channel=channel, wait=False)
+        csvs.started()
+        log.started()
     except OSError as exc:
         raise ConfigError(f"run folder {run_dir}: cannot create the recording ({exc})") from None
     devices = open_devices(TappedBus(bus, log), exp, run.lockstep)
@@ -251,13 +272,22 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         result["metrics_arrival_window_s"] = list(m.arrival_window)
         result["metrics_notes"] = list(m.notes)
     text = json.dumps(result, indent=2)
+    for last_try in (False, True):
+        try:
+            tmp = run_dir / "result.json.tmp"
+            tmp.write_text(text)
+            os.replace(tmp, run_dir / "result.json")       # never a half-written result.json
+            break
+        except OSError as exc:
+            if not last_try and (run_dir / RESERVE).exists():
+                (run_dir / RESERVE).unlink()              # the disk is full: the room kept for this
+                continue
+            print(f"error: could not write {run_dir / 'result.json'} ({exc}); the result was:\n{text}",
+                  file=sys.stderr, flush=True)
     try:
-        tmp = run_dir / "result.json.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, run_dir / "result.json")       # never a half-written result.json
-    except OSError as exc:
-        print(f"error: could not write {run_dir / 'result.json'} ({exc}); the result was:\n{text}",
-              file=sys.stderr, flush=True)
+        (run_dir / RESERVE).unlink(missing_ok=True)
+    except OSError:
+        pass
     out("control result " + json.dumps({k: result[k] for k in result if k not in ("events", "realtime")}))
     if exp.recording.mcap:
         out(write_mcap(run_dir))

@@ -30,17 +30,23 @@ class Supervisor:
         self._th_prev: tuple[int, float, float] | None = None  # (seq, sway_angle [rad], t_sample [s])
         self._implausible: str | None = None              # latched: one bad sample stops the run
 
-    def check(self, r: Reading, now: float, running: bool) -> str | None:
-        """`running`: the drive must be ENABLED (a RUNNING cycle after the first)."""
+    def check(self, r: Reading, now: float, running: bool, late: float = 0.0) -> str | None:
+        """`running`: the drive must be ENABLED (a RUNNING cycle after the first). `late` [s]: how late
+        this cycle woke. A host that stalled the controller for that long has most likely stalled the
+        rig too, which then had no chance to answer: a sensor is silent only for the time the
+        controller was there to hear it."""
         s = self.s
         q, th = r.crank_angle, r.sway_angle
         if not self.lockstep:
             for name, smp in (("encoder", q), ("PSD camera", th)):
-                age = smp.silence(now)
+                age = smp.silence(now) - late
                 if age > self.sensor_timeout:
                     what = "no answer to SYNC" if smp.sync_driven else "no valid frame"
+                    why = f"; {smp.rejected_since}" if smp.rejected_since else ""
+                    if late > 0.0005:
+                        why = f"; the controller itself woke {late * 1e3:.1f} ms late, not counted" + why
                     return (f"{name} silent: {what} for {age * 1e3:.1f} ms "
-                            f"(limit {s.sensor_timeout_periods:g} control periods = {self.sensor_timeout * 1e3:.1f} ms)")
+                            f"(limit {s.sensor_timeout_periods:g} control periods = {self.sensor_timeout * 1e3:.1f} ms){why}")
         if r.drive_state is DriveState.FAULT:
             return f"rig reports FAULT ({r.fault or 'fault code not reported yet'})"
         if running and r.drive_state is not DriveState.ENABLED:

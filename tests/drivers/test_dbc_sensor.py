@@ -1,4 +1,5 @@
 """The DBC sensor backend: its fast path against cantools, the frame checks, every misconfiguration."""
+import dataclasses
 import math
 import random
 from pathlib import Path
@@ -107,10 +108,13 @@ def test_quantisation_model_is_the_round_trip():
     (dict(crc_signal="SwayAngle"), "device.dbc.crc_signal"),
     (dict(counter_signal="SwayAngle"), "device.dbc.counter_signal"),
     (dict(unit="rad"), "cannot hold"),         # 0.001 rad per bit: +-32.8 rad holds; but ...
+    (dict(unit="mrad"), "device.dbc.unit = 'mrad', but lab_psd.dbc gives signal SwayAngle the unit 'deg'"),
 ])
 def test_misconfiguration_names_the_field(kw, field, tmp_path):
     if kw.get("unit") == "rad":        # ... a signal read in urad holds only +-32767 urad = +-1.9 deg < 20 deg
-        kw = dict(unit="urad")
+        dbc = tmp_path / "lab_psd.dbc"   # (a DBC that gives no unit: the range check is what catches it)
+        dbc.write_text((Path(LAB).parent / "lab_psd.dbc").read_text().replace('"deg" HIL', '"" HIL'))
+        kw = dict(unit="urad", file=str(dbc))
     with pytest.raises(ConfigError, match=field.replace("(", r"\(")):
         load_map(lab_cfg(**kw), 20.0)
 
@@ -126,3 +130,25 @@ def test_crc_needs_a_counter_and_a_dbc_sensor_needs_its_signals():
 def test_lab_toml_resolves_the_dbc_next_to_it():
     exp = load_config(LAB)
     assert Path(exp.device.dbc.file) == LAB_DBC
+
+
+def test_a_counter_jump_beyond_half_its_range_is_out_of_sequence_and_raises_the_alarm():
+    from drivers.device import Reading
+    s = sensor()                                            # a 4-bit counter: gaps up to 8 are lost frames
+    s.handle(frame(0.5, 0), 0.0)
+    s.handle(frame(0.5, 9), 0.001)                          # 9 steps on: not a loss, a different sequence
+    assert s.stats()["frames_rejected"]["out_of_sequence"] == 1 and s._sway.seq == 0
+    r = Reading()
+    s.update(r, frozenset({"sway_sensor"}), 0.001)
+    assert "out of sequence" in r.alarm and "counter 9 after 0" in r.alarm
+    s.handle(frame(0.5, 8), 0.002)                          # 8 steps from 0: 7 frames lost, accepted
+    assert s.stats()["frames_lost"] == 7 and s._sway.seq == 8
+
+
+def test_the_sensors_offset_is_subtracted():
+    exp = load_config(LAB)
+    exp = dataclasses.replace(exp, device=dataclasses.replace(exp.device, dbc=dataclasses.replace(
+        exp.device.dbc, offset=0.25)))
+    s = DbcSensor(exp, Port(can.Bus(interface="virtual", channel="dbc-unit-offset")))
+    s.handle(frame(1.5, 0), 0.0)                            # reads 1.5 deg where rest is 0.25 deg
+    assert s._sway.value == pytest.approx(math.radians(1.25))

@@ -122,3 +122,12 @@ def test_registry_names_and_roles():
 def test_reading_defaults_say_nothing_was_heard():
     r = Reading()
     assert r.crank_angle.count == 0 and r.sway_angle.age(0.0) == float("inf") and r.answered is None
+
+
+def test_a_sync_sensor_silent_for_longer_than_64_syncs_is_still_measured_from_its_first_unanswered_sync():
+    """The pending list held 64 SYNC times: a timeout above 64 periods never tripped (issue 18.12)."""
+    from drivers.device import Sample
+    s = Sample(sync_driven=True, period=0.001)
+    for k in range(1000):                  # 1 s of SYNCs at 1 kHz, none answered
+        s.pending.append(10.0 + k * 0.001)
+    assert abs(s.silence(11.0) - 1.0) < 1e-9

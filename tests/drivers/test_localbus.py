@@ -189,3 +189,78 @@ def test_a_slow_reader_that_also_replies_gets_everything_a_peer_sent_before_it_e
     finally:
         reader.shutdown()
     assert got == list(range(3000))
+
+
+def _join_and_talk(k: int, n: int, t_send: float, t_end: float, out) -> None:
+    """A forked node: join, send one frame at t_send, report which of the n others it heard."""
+    heard = set()
+    try:
+        bus = LocalBus("join")
+        try:
+            while time.monotonic() < t_send:      # on the bus: polling, as the rig and the controller do
+                m = bus.recv(0.01)
+                if m is not None:
+                    heard.add(m.arbitration_id - 0x100)
+            bus.send(msg(0x100 + k), timeout=1.0)
+            while len(heard) < n - 1 and time.monotonic() < t_end:
+                m = bus.recv(0.02)
+                if m is not None:
+                    heard.add(m.arbitration_id - 0x100)
+        finally:
+            bus.shutdown()
+    finally:
+        os.write(out, f"{k} {' '.join(map(str, sorted(heard)))}\n".encode())
+
+
+def test_twelve_nodes_joining_at_once_all_hear_each_other_in_50_rounds(root):
+    """Joining while another node is between bind() and listen() was refused, and the joiner then
+    unlinked that node's live socket: 4 of 26 rounds left a node cut off from later joiners."""
+    n, rounds, failures = 12, 50, []
+    for r in range(rounds):
+        rd, wr = os.pipe()
+        t0 = time.monotonic()
+        t_send = t0 + 0.8                          # every node has joined: open plus its wait for later peers
+        pids = []
+        for k in range(n):
+            pid = os.fork()
+            if pid == 0:                          # the child: no pytest machinery, only the bus
+                code = 1
+                try:
+                    os.close(rd)
+                    _join_and_talk(k, n, t_send, t_send + 1.5, wr)
+                    code = 0
+                finally:
+                    os._exit(code)
+            pids.append(pid)
+        os.close(wr)
+        for pid in pids:
+            os.waitpid(pid, 0)
+        with os.fdopen(rd) as f:
+            lines = f.read().split("\n")
+        heard = {int(s.split()[0]): set(map(int, s.split()[1:])) for s in lines if s}
+        missing = {k: sorted(set(range(n)) - {k} - heard.get(k, set())) for k in range(n)}
+        missing = {k: v for k, v in missing.items() if v or k not in heard}
+        if missing:
+            failures.append((r, missing))
+        assert not os.listdir(root / "join"), f"round {r}: sockets left behind"
+    assert not failures, f"{len(failures)} of {rounds} rounds had a node not hearing others: {failures[:3]}"
+
+
+def test_a_socket_path_at_the_unix_limit_still_joins(tmp_path, monkeypatch):
+    """The name a socket is bound under while it joins is no longer than its final name (a longer
+    one broke buses whose final path fitted the 107-byte limit)."""
+    channel = "c"
+    base = str(tmp_path / "b")
+    name_len = len(f"{os.getpid():010d}-0000.sock")
+    pad = 107 - (len(base) + 1 + len(channel) + 1 + name_len)     # <root>/<channel>/<name> = 107 bytes
+    assert pad > 0
+    root = base + "x" * pad
+    monkeypatch.setenv("HIL_LOCALBUS_DIR", root)
+    a, b = LocalBus(channel), LocalBus(channel)
+    try:
+        assert len(a.path) <= 107 and len(b.path) <= 107
+        a.send(msg(0x123))
+        assert [m.arbitration_id for m in drain(b)] == [0x123]
+    finally:
+        a.shutdown()
+        b.shutdown()

@@ -23,11 +23,27 @@ def crashed_folder(tmp_path, result_text):
 
 @pytest.mark.parametrize("argv, words", [
     (["control", "--case", "all"], "runs one case"),
-    (["rig", "--watchdog-ms", "inf"], "watchdog_ms = inf"),
-    (["rig", "--inject-fault-at", "-1"], "--inject-fault-at = -1.0"),
-    (["rig", "--inject-fault-at", "nan"], "--inject-fault-at = nan"),
+    (["rig", "--watchdog-ms", "inf"], "argument --watchdog-ms: invalid watchdog in ms (1 to 10000) value: 'inf'"),
+    (["rig", "--inject-fault-at", "-1"], "argument --inject-fault-at: invalid time in s"),
+    (["rig", "--inject-fault-at", "nan"], "argument --inject-fault-at: invalid time in s"),
     (["rig", "-i", "crane_local", "-c", "bad chan/x"], "channel 'bad chan/x'"),
-    (["control", "--duration", "nan"], "duration = nan"),
+    (["control", "--duration", "nan"], "argument --duration: invalid duration in s"),
+    # each of these was a traceback (issue 18.12)
+    (["control", "--duration", "-5", "--dry-run"], "argument --duration: invalid duration in s"),
+    (["control", "--rate", "0"], "argument --rate: invalid rate in Hz (100 to 10000)"),
+    (["scan", "--duration", "nan"], "argument --duration: invalid duration"),
+    (["scan", "--duration", "-5"], "argument --duration: invalid duration"),
+    (["watch", "--duration", "nan"], "argument --duration: invalid duration"),
+    (["watch", "--key", "hil/**/$*", "--duration", "1"], "--key 'hil/**/$*': not a Zenoh key expression"),
+    (["bench", "--rates", "0"], "--rates '0': expected rates in [100, 10000] Hz"),
+    (["bench", "--seconds", "nan"], "--seconds nan: must be in [6, 3600]"),
+    (["foxglove", "--port", "99999"], "argument --port: invalid TCP port (1 to 65535) value: '99999'"),
+    (["foxglove", "--port", "-1"], "argument --port: invalid TCP port"),
+    (["foxglove", "--host", "999.1.1.1"], "argument --host: invalid IP address"),
+    (["foxglove", "--mcap", "/"], "--mcap /: is a folder"),
+    (["sweep", "-n", "0"], "argument -n: invalid count"),
+    (["scan", "-i", "udp_multicast", "--bus-kwargs", "port=99999"], "Port config must be inside 0-65535 range"),
+    (["export", "/", "--mcap", "--out", "/proc/x.mcap"], "not a run folder"),
 ])
 def test_bad_arguments(argv, words):
     r = hil(*argv)
@@ -52,3 +68,26 @@ def test_demo_on_a_bus_that_cannot_open(tmp_path):
     r = hil("demo", "-i", "socketcan", "-c", "nosuchcan9", "--case", "1", "--out", str(tmp_path))
     assert r.returncode == 2 and "cannot open CAN bus socketcan:nosuchcan9" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and not any(tmp_path.iterdir())
+
+
+def test_output_folder_under_a_file(tmp_path):
+    (tmp_path / "f").write_text("")
+    for argv in (["simulate", "--case", "5"], ["sweep", "--case", "5", "-n", "2"], ["demo"]):
+        r = hil(*argv, "--out", str(tmp_path / "f" / "x"))
+        assert r.returncode == 2 and "cannot create the folder (Not a directory)" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("text, words", [
+    ("[trajectory]\nduration = 1e7", "trajectory.duration = 10000000.0: is 10000000000 cycles"),
+    ("[safety]\nsensor_timeout_periods = 1e12", "is longer than 1 s at 1000 Hz"),
+    ("[safety]\nmax_trolley_speed = 1e9", "safety.max_trolley_speed = 1000000000.0: must be <= 10"),
+    ("[safety]\nmax_sway_rate_deg_s = 1e9", "must be <= 3600"),
+    ("[safety]\nfirst_contact_timeout_s = 1e9", "must be <= 600"),
+    ("[device]\ndrive = \"cia402\"\n[device.cia402]\nheartbeat_timeout_ms = 1e15", "must be <= 10000"),
+])
+def test_a_setting_that_would_disable_a_safety_check_is_refused(tmp_path, text, words):
+    p = tmp_path / "c.toml"
+    p.write_text(text + "\n")
+    r = hil("config", "show", "--config", str(p))
+    assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr

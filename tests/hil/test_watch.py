@@ -73,6 +73,7 @@ def test_watch_raw_started_before_and_after_the_controller(start_process, host_b
     cycles_first = [row[0] for r in first for row in r["payload"]["rows"]]
     cycles_late = [row[0] for r in late for row in r["payload"]["rows"]]
     assert cycles_first == list(range(15001))          # started before: every cycle
+    assert len({r["payload"]["run"] for r in first + late}) == 1     # one publisher's run id on every batch
     assert cycles_late[0] > 0 and cycles_late[-1] == 15000 and cycles_late == list(range(cycles_late[0], 15001))
     gone = [r for r in raw_records(after) if r["key"] == "hil/crane1/alive/control" and r.get("liveliness")]
     assert [r["liveliness"] for r in gone] == ["PUT", "DELETE"]
@@ -130,3 +131,81 @@ def test_watch_flat_over_udp_and_the_foxglove_bridge_carry_every_cycle(start_pro
         rows = [json.loads(m.data) for _, ch, m in mcap_reader.make_reader(f).iter_messages() if ch.topic == "/crane/row"]
     assert [r["cycle"] for r in rows] == list(range(6001))
     assert rows[100]["current_cmd"] == got[100]["current_cmd"]
+
+
+def _bad(**over):
+    m = msg(0, 3)
+    m.update(over)
+    return m
+
+
+MALFORMED = [
+    ("hil/crane1/telemetry", {"columns": ["cycle", "x"], "rows": [[1, 2.0]]}),          # crashed watch: KeyError 'time'
+    ("hil/crane1/telemetry", _bad(v=2)),
+    ("hil/crane1/telemetry", _bad(rows=[[0] + [float("nan")] * 11 + [False]])),
+    ("hil/crane1/telemetry", _bad(rows=[[0] + ["1"] * 11 + [False]])),
+    ("hil/crane1/telemetry", _bad(rows=[[0] + [1.0] * 10 + [False]])),                  # one column short
+    ("hil/crane1/telemetry", _bad(rows=[[5] + [1.0] * 11 + [False], [5] + [1.0] * 11 + [False]])),   # cycle repeated
+    ("hil/crane1/telemetry", _bad(rows=[[True] + [1.0] * 11 + [False]])),
+    ("hil/crane1/telemetry", _bad(rows=[])),
+    ("hil/crane1/telemetry", [1, 2, 3]),
+    ("hil/crane1/telemetry", None),
+    ("hil/crane1/events", {"process": "control", "kind": 3, "text": "x"}),
+    ("hil/crane1/timing", {"wake_jitter_us": {}}),
+    ("hil/crane1/rig/state", {"t": "0", "trolley_position": 0.3, "sway_angle": 0.0, "drive_state": "X", "fault_code": "NONE"}),
+    ("hil/crane1/rig/state", {"t": 0.0, "trolley_position": float("inf"), "sway_angle": 0.0, "drive_state": "X",
+                              "fault_code": "NONE"}),
+]
+
+
+@pytest.mark.parametrize("key, payload", MALFORMED)
+def test_viewers_count_and_drop_what_is_not_a_telemetry_message(key, payload):
+    """Any local Zenoh peer can put on the key: the view, --flat and the Foxglove bridge drop it."""
+    from hil.commands.foxglove_cmd import Bridge
+    from hil.watch import flat_lines
+
+    w = WatchState()
+    w.on_sample("hil/crane1/telemetry", msg(0, 5), now=0.0)
+    before = w.render(now=0.1)
+    w.on_sample(key, payload, now=0.1)                 # never raises
+    assert w.malformed == 1 and w.rows == 5 and w.messages == 1
+    view = w.render(now=0.2)
+    kept = [line for line in view.split("\n") if not line.startswith("DROPPED")]
+    assert "DROPPED    1 malformed messages" in view and kept[2:] == before.split("\n")[2:]
+    if key.endswith("/telemetry"):
+        assert flat_lines(payload) == []
+
+    logged = []
+
+    class Channel:
+        def __init__(self, topic, schema=None):
+            self.topic = topic
+
+        def log(self, m):
+            logged.append((self.topic, m))
+
+    FakeFoxglove = type("FakeFoxglove", (), {"Channel": Channel})
+
+    b = Bridge(FakeFoxglove, "hil/crane1/**")
+    b.on_sample(key, payload)
+    assert logged == [] and b.malformed == 1
+    b.on_sample("hil/crane1/telemetry", msg(0, 2))     # the real ones still pass
+    assert [m["cycle"] for t, m in logged if t == "/crane/row"] == [0, 1] and b.malformed == 1
+
+
+def test_the_messages_this_project_publishes_are_valid():
+    from runtime.telemetry import invalid_sample
+    assert invalid_sample("telemetry", msg(0, 200)) is None
+    assert invalid_sample("events", {"process": "control", "kind": "state", "text": "RUNNING", "t_wall": 1.0}) is None
+    assert invalid_sample("rig/state", {"t": 0.0, "trolley_position": 0.3, "sway_angle": 0.0, "crank_angle": 0.1,
+                                        "drive_state": "DISABLED", "fault_code": "NONE", "current": 0.0}) is None
+
+
+def test_two_publishers_of_rows_on_the_key_are_shown():
+    w = WatchState(window_s=1.0)
+    w.on_sample("hil/crane1/telemetry", {**msg(0, 5), "run": "aaaa"}, now=0.0)
+    assert "WARNING" not in w.render(now=0.1)
+    w.on_sample("hil/crane1/telemetry", {**msg(5, 5), "run": "bbbb"}, now=0.2)
+    assert "WARNING    2 publishers of rows on the key (runs aaaa, bbbb)" in w.render(now=0.3)
+    w.on_sample("hil/crane1/telemetry", {**msg(10, 5), "run": "bbbb"}, now=1.5)
+    assert "WARNING" not in w.render(now=1.6)          # the other one stopped

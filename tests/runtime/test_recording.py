@@ -1,6 +1,7 @@
 """Recording pieces without processes: streamed CSVs, a full disk, the bus log's completeness,
 own loop-backs and timestamps, run folders."""
 import os
+import threading
 import time
 
 import can
@@ -26,7 +27,7 @@ class FakeProc:
 
 def test_csv_rows_are_on_disk_while_the_run_goes_and_complete_at_close(tmp_path):
     proc = FakeProc(1000)
-    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, period=0.02, timing_lag=10).start(proc)
+    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, 1000, period=0.02, timing_lag=10).start(proc)
     proc.cycles = 400
     time.sleep(0.2)
     mid = read_csv(tmp_path / "timeseries.csv")
@@ -39,20 +40,26 @@ def test_csv_rows_are_on_disk_while_the_run_goes_and_complete_at_close(tmp_path)
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_a_full_disk_mid_run_sets_the_recording_error_the_supervisor_stops_on(tmp_path):
+def test_a_file_that_cannot_be_written_is_refused_at_start_and_a_write_failing_mid_run_stops_the_run(tmp_path):
     os.symlink("/dev/full", tmp_path / "timeseries.csv")      # every write: ENOSPC
     proc = FakeProc(100)
-    with pytest.raises(OSError):                            # the header cannot even be flushed
-        CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS)
+    with pytest.raises(OSError, match="No space left"):      # the header cannot even be flushed
+        CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, 100)
     os.unlink(tmp_path / "timeseries.csv")
-    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, period=0.01)
-    s._files[0] = open("/dev/full", "w")                    # the disk fills after the start
+    os.mkfifo(tmp_path / "timeseries.csv")                    # a reader that takes the header, then goes
+    def reader():
+        with open(tmp_path / "timeseries.csv") as f:
+            f.readline()
+    t = threading.Thread(target=reader)
+    t.start()
+    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, 100, period=0.01)
+    t.join(10)
     s.start(proc)
     proc.cycles = 50
-    time.sleep(0.2)
-    assert proc.recording_error and "No space left" in proc.recording_error
+    time.sleep(0.5)
+    assert proc.recording_error and "Broken pipe" in proc.recording_error
     st = s.close()
-    assert not st["complete"] and "No space left" in st["error"]
+    assert not st["complete"] and "Broken pipe" in st["error"]
 
 
 def test_bus_log_is_complete_only_when_nothing_was_dropped(tmp_path):
@@ -62,8 +69,7 @@ def test_bus_log_is_complete_only_when_nothing_was_dropped(tmp_path):
     st = log.close()
     assert st["complete"] and st["frames_written"] == 100
     assert len(list(can.LogReader(str(tmp_path / "bus.log")))) == 100
-    log = BusLog(tmp_path / "bus2.log")
-    log.worker.maxsize = 0                                  # nothing fits: every frame dropped
+    log = BusLog(tmp_path / "bus2.log", capacity=0)        # nothing fits: every frame dropped
     log.offer(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
     st = log.close()
     assert not st["complete"] and st["dropped"] == 1
@@ -92,6 +98,28 @@ def test_tapped_bus_logs_each_sent_frame_once_and_keeps_time_monotonic(tmp_path)
     assert all(b >= a for a, b in zip(ts, ts[1:]))
 
 
+def test_on_an_interface_that_does_not_echo_a_frame_equal_to_one_sent_is_real_and_kept(tmp_path):
+    bus = can.Bus(interface="virtual", channel="tap-noecho")              # no loop-back, as crane_local
+    other = can.Bus(interface="virtual", channel="tap-noecho")
+    log = BusLog(tmp_path / "bus.log")
+    tap = TappedBus(bus, log)
+    try:
+        assert not tap.echoes
+        frame = can.Message(arbitration_id=0x201, data=b"\x0f\x00\x10\x00", is_extended_id=False)
+        for _ in range(3):
+            tap.send(frame)
+            other.send(frame)                                             # a second master replaying it
+        got = []
+        while (m := tap.recv(0.2)) is not None:
+            got.append(m)
+        assert len(got) == 3 and tap.own_echoes == 0
+    finally:
+        log.close()
+        bus.shutdown()
+        other.shutdown()
+    assert len(list(can.LogReader(str(tmp_path / "bus.log")))) == 6       # 3 sent + 3 received
+
+
 def test_run_folders_are_unique_and_never_reused_without_force(tmp_path):
     a = make_run_dir(tmp_path / "20261213-120000-case5", unique=True)
     b = make_run_dir(tmp_path / "20261213-120000-case5", unique=True)     # the same second
@@ -103,16 +131,58 @@ def test_run_folders_are_unique_and_never_reused_without_force(tmp_path):
     assert make_run_dir(tmp_path / "empty", unique=False).is_dir()
 
 
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
 def test_a_failing_bus_log_stops_the_run_too(tmp_path):
     proc = FakeProc(10)
+    os.symlink("/dev/full", tmp_path / "bus.log")             # opens, but every flush fails
     log = BusLog(tmp_path / "bus.log")
-    log._writer.file.close()                                # every write now fails
-    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, period=0.01).start(proc, log)
+    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, 10, period=0.01).start(proc, log)
     log.offer(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
-    time.sleep(0.2)
-    assert proc.recording_error and proc.recording_error.startswith("writing bus.log: 1 write error")
+    time.sleep(0.5)
+    assert proc.recording_error and proc.recording_error.startswith("writing bus.log: ")
+    assert "No space left" in proc.recording_error
     s.close()
-    log.worker.close()
+    assert not log.close()["complete"]
+
+
+def test_a_killed_control_process_loses_no_completed_row_and_no_frame(tmp_path):
+    """kill -9 of the process that owns the recording: its writers write out everything it had stored."""
+    code = f"""
+import os, signal, time, can, numpy as np
+from hil.process.control import TIMING_COLUMNS
+from runtime.recording import BusLog, CsvStream
+from runtime.row import COLUMNS
+from tests.runtime.test_recording import FakeProc
+proc = FakeProc(5000)
+log = BusLog({str(tmp_path / "bus.log")!r})
+s = CsvStream({str(tmp_path)!r}, COLUMNS, TIMING_COLUMNS, 5000, period=10.0).start(proc, log)
+rows = proc.rows.copy()
+proc.rows[:] = np.nan
+for k in range(3000):                   # rows completed after the last count handed over (period 10 s)
+    proc.rows[k] = rows[k]
+    proc.cycles = k + 1
+for i in range(2000):
+    log.offer(can.Message(arbitration_id=0x100 + i % 7, data=bytes([i % 256]), is_extended_id=False, timestamp=1.0 + i))
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-c", code], cwd=os.getcwd(), timeout=60)
+    assert r.returncode == -9
+    deadline = time.monotonic() + 20
+    expect = FakeProc(5000).rows[:3000]
+    while time.monotonic() < deadline:          # the writers finish on their own, after the parent's death
+        try:
+            got = read_csv(tmp_path / "timeseries.csv")
+            frames = list(can.LogReader(str(tmp_path / "bus.log")))
+        except Exception:
+            got, frames = None, []
+        if got is not None and len(got["time"]) == 3000 and len(frames) == 2000:
+            break
+        time.sleep(0.2)
+    assert np.array_equal(got["time"], expect[:, 0]) and np.array_equal(got["current_cmd"], expect[:, -1])
+    assert [m.arbitration_id for m in frames] == [0x100 + i % 7 for i in range(2000)]
+    assert [bytes(m.data) for m in frames] == [bytes([i % 256]) for i in range(2000)]
 
 
 def test_bus_log_on_disk_is_whole_lines_while_the_run_goes(tmp_path):

@@ -159,11 +159,17 @@ def test_frozen_or_killed_subscriber_does_not_disturb_the_loop(start_process, ho
     assert res["complete"] and res["telemetry"]["active"]
     # The publisher never blocks the cycle: what it could not hand to Zenoh is counted; a loop
     # held up by it would stall for the whole freeze (here seconds) and fault the rig's 300 ms
-    # watchdog. Overruns stay at this noisy machine's level without subscriber (0.1-1.5 % of
-    # cycles; hil bench compares on/off properly): the margin is generous.
+    # watchdog (the run would not complete). One that is slowed by it shows in the cycle's compute
+    # time while the subscriber is frozen, against the same run once it is gone (a same-run
+    # baseline: overrun counts follow the host's load, not the subscriber; hil bench compares
+    # telemetry on and off).
     assert res["telemetry"]["dropped"] + res["telemetry"]["rows_published"] == res["cycles"]
-    assert res["timing"]["overruns"] < 0.05 * res["cycles"]
-    assert res["timing"]["wake_jitter_us"]["max"] < 100_000
+    timing = read_csv(tmp_path / "run" / "timing.csv")
+    k, compute = timing["cycle"], timing["compute_us"]
+    frozen = float(np.nanmedian(compute[(k >= 1000) & (k < 4000)]))
+    gone = float(np.nanmedian(compute[k >= 5000]))
+    assert frozen < 2.0 * gone + 50.0, (frozen, gone)
+    assert res["timing"]["wake_jitter_us"]["max"] < 300_000          # the rig's watchdog
     assert len(records(out)) > 0
 
 
@@ -204,8 +210,9 @@ def test_a_frozen_publisher_process_delays_the_exit_by_a_bounded_time(start_proc
                         "--zenoh-listen", f"tcp/127.0.0.1:{next(_ports)}")
     ctl.wait_line(lambda s: s.startswith("telemetry: Zenoh"), timeout=60)
     children = open(f"/proc/{ctl.p.pid}/task/{ctl.p.pid}/children").read().split()
-    assert len(children) == 1
-    os.kill(int(children[0]), signal.SIGSTOP)          # the publisher freezes before the run starts
+    pubs = [c for c in children if b"telemetry_publisher" in Path(f"/proc/{c}/cmdline").read_bytes()]
+    assert len(pubs) == 1, children                    # (the recording's writers are children too)
+    os.kill(int(pubs[0]), signal.SIGSTOP)              # the publisher freezes before the run starts
     rig = start_process("rig", *bus_args[0], "--lockstep", "--config", str(cfg), "--no-telemetry")
     t0 = time.monotonic()
     ctl.wait_line(lambda s: s.startswith("control result"), timeout=120)   # printed after the close

@@ -177,3 +177,33 @@ def test_rig_memory_stays_flat_over_a_long_lockstep_run(start_process, bus_args,
     print(f"FIGURE rig memory: {marks}")
     assert grow < 1024, marks
     assert marks[60_000].get("VmLck", 0) - marks[10_000].get("VmLck", 0) < 1024, marks
+
+
+def test_a_backlog_of_syncs_does_not_silence_a_camera_on_its_own_clock(start_process, bus_args, test_bus, tmp_path):
+    """A real camera's clock and a real drive's heartbeat do not wait for a busy node's receive
+    queue: the rig under a SYNC flood (more than it can answer) keeps the camera near its rate."""
+    if bus_args[0][1] == "socketcan":
+        pytest.skip("under emulation this test's sender (550 SYNC/s measured) cannot outrun the rig")
+    from tests.hil.process.test_lab_rig import LAB_TEXT
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text(LAB_TEXT)
+    rig = start_process("rig", *bus_args[0], "--config", str(cfg), "--no-telemetry")
+    cam = 0x2A5
+    end = time.monotonic() + 60
+    while (m := test_bus.recv(0.1)) is None or m.arbitration_id != cam:
+        assert time.monotonic() < end, "the camera never sent"
+    sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+    seen, t0 = 0, time.monotonic()
+    while time.monotonic() - t0 < 3.0:
+        for _ in range(50):
+            try:
+                test_bus.send(sync)
+            except can.CanError:
+                pass
+        while (m := test_bus.recv(0.0)) is not None:
+            seen += m.arbitration_id == cam and time.monotonic() - t0 > 1.0
+    rig.stop()
+    s = rig.summary()
+    assert s["syncs"] > 5000, s                     # the flood came in
+    # 2 s at 1 kHz on its own clock; a rig draining its queue before its timers sent a few per second
+    assert seen > 0.3 * 2000, (seen, s)

@@ -2,6 +2,7 @@
 as the attacker. Each test states the attack and checks what the rig did and what was recorded."""
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -103,11 +104,14 @@ def test_junk_datagrams_and_unpackable_frames_crash_neither_process(start_proces
     0x900) on udp_multicast, in both processes' sockets, during a run (issue 9.2). Expected: both
     count them and go on; the run completes and its folder is whole."""
     from can.interfaces.udp_multicast.utils import pack_message
-    cfg = write(tmp_path, "short.toml", "[trajectory]\nduration = 6.0\n")
+    cfg = write(tmp_path, "short.toml", "[trajectory]\nduration = 12.0\n")
     port = int(udp_bus_args[0][-1].split("=")[1])
     rig = start_process("rig", *udp_bus_args[0], "--lockstep", "--config", cfg)
     ctl = start_process("control", *udp_bus_args[0], "--lockstep", "--config", cfg, "--case", "5",
                         "--run-dir", str(tmp_path / "j"))
+    # the attack starts once the loop runs: on a loaded host the controller can take seconds to
+    # import and bring up, and junk sent before it joins the group reaches only the rig
+    ctl.wait_line(lambda s: progress_time(s) is not None, timeout=60)
     bad = can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False)
     raw = pack_message(bad).replace(b"\xcd\x01\x23", b"\xcd\x09\x00")   # msgpack uint16 0x123 -> 0x900
     assert raw != pack_message(bad)
@@ -190,16 +194,21 @@ def test_run_dir_is_never_overwritten_without_force(start_process, host_bus_args
     assert (d / "result.json").read_text() == "{}"
 
 
+def small_tmpfs(path, size: str):
+    """A tmpfs of `size` mounted at `path` (the caller unmounts it); skips where it cannot be mounted."""
+    if os.getuid() != 0:
+        pytest.skip("needs root to mount a small tmpfs")
+    path.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
+    if r.returncode:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
+    return path
+
+
 def test_disk_full_is_refused_before_the_drive_is_touched(start_process, host_bus_args, tmp_path):
     """A run folder on a 1 MB filesystem (the recording needs ~18 MB): error before any ENABLE."""
     bus_args = host_bus_args
-    if os.getuid() != 0:
-        pytest.skip("needs root to mount a small tmpfs")
-    small = tmp_path / "small"
-    small.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(small)], capture_output=True)
-    if r.returncode:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
+    small = small_tmpfs(tmp_path / "small", "1m")
     try:
         ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(small / "r"), "--no-telemetry")
         ctl.p.wait(timeout=60)
@@ -207,6 +216,44 @@ def test_disk_full_is_refused_before_the_drive_is_touched(start_process, host_bu
         assert ctl.p.returncode == 2 and "MB free" in ctl.output, ctl.output
     finally:
         subprocess.run(["umount", str(small)], capture_output=True)
+
+
+def test_disk_full_mid_run_stops_safely_and_keeps_readable_files_and_the_result(start_process, host_bus_args, tmp_path):
+    """The disk fills while the run goes (issue 18.5; it used to exit 1 with no result.json and half a
+    CSV row): a safe stop naming the disk, result.json written in the room kept for it, every CSV
+    row and bus.log line whole, the drive disabled."""
+    bus_args = host_bus_args
+    disk = small_tmpfs(tmp_path / "disk", "40m")
+    try:
+        rig = start_process("rig", *bus_args[0], "--lockstep", "--no-telemetry")
+        ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(disk / "r"),
+                            "--no-telemetry")
+        ctl.wait_line(lambda s: s.startswith("progress t="), timeout=120)
+        with open(disk / "filler", "wb") as f:              # fill the disk to the last block
+            try:
+                while True:
+                    f.write(bytes(1 << 16))
+                    f.flush()
+            except OSError:
+                pass
+        ctl.p.wait(timeout=300)
+        ctl.stop()
+        rig.stop()
+        run = disk / "r"
+        res = json.loads((run / "result.json").read_text())
+        assert ctl.p.returncode == 3 and not res["complete"], ctl.output
+        assert "recording failed" in res["result"] and "No space left on device" in res["result"], res["result"]
+        assert rig.summary()["state_at_exit"] != "ENABLED"
+        header, *rows = (run / "timeseries.csv").read_text().split("\n")
+        assert rows[-1] == "" and all(len(r.split(",")) == len(header.split(",")) for r in rows[:-1])
+        t = [float(r.split(",")[0]) for r in rows[:-1]]
+        assert t and np.allclose(np.diff(t), 1e-3)                 # whole rows, one per cycle, up to the failure
+        log = (run / "bus.log").read_text()
+        assert log.endswith("\n") and all(re.fullmatch(r"\(\d+\.\d+\) \S+ [0-9A-F]+#[0-9A-F]* [RT]", x)
+                                          for x in log.splitlines())
+        assert not (run / "result.json.reserve").exists()
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
 
 def test_bus_log_replays_into_a_rig_without_one_stale_counter(start_process, bus_args, tmp_path):

@@ -19,6 +19,13 @@ class Sniffer:
 
     def __init__(self, cfg):
         self.bus = open_bus(cfg)
+        sock = getattr(self.bus, "socket", None)
+        if sock is not None:              # SocketCAN: room for seconds of frames while this process waits for a CPU
+            import socket
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), 1 << 24)
+            except OSError:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 24)
         self.frames, self._stop = [], threading.Event()
         self.t = threading.Thread(target=self._run, daemon=True)
         self.t.start()
@@ -78,7 +85,9 @@ def test_dry_run_shows_the_rig_and_never_enables_the_drive(start_process, bus_ar
         rpdos = [struct.unpack("<Hh", m.data) for m in frames if m.arbitration_id == 0x201]
         # disable voltage (and the quick stop of the exit path), zero torque: never a step towards enabled
         assert rpdos and all(command_of(cw) in (Cw.DISABLE_VOLTAGE, Cw.QUICK_STOP) and torque == 0 for cw, torque in rpdos)
-        assert sum(m.arbitration_id == 0x080 for m in frames) > 100               # SYNC at the control rate
+        # SYNC at the control rate: one per cycle the dry run ran (under emulation 80 SYNCs in 2 s were seen)
+        cycles = int(re.search(r"dry-run: (\d+) cycles", ctl.output).group(1))
+        assert cycles > 10 and sum(m.arbitration_id == 0x080 for m in frames) >= 0.9 * cycles, ctl.output
     else:
         cmds = [m for m in frames if m.arbitration_id == ProtocolConfig().drive_cmd_id]
         assert cmds and all(not m.data[2] & DriveFlags.ENABLE for m in cmds)
@@ -100,5 +109,27 @@ def test_scan_lists_the_lab_rig_without_sending(start_process, bus_args, tmp_pat
     out = scan.output
     assert scan.p.returncode == 0, out
     assert "node 1 heartbeat, OPERATIONAL" in out
-    assert re.search(r"0x2A5 +\d+\.\d Hz .*PSD_CAMERA: .*SwayAngle=", out), out
+    # both pages of the multiplexed message, each decoded from its own last frame
+    assert re.search(r"0x2A5 +\d+\.\d Hz .*PSD_CAMERA: Page=measurement.*SwayAngle=.* \| Page=diagnostics", out), out
     assert "nothing was sent" in out
+
+
+def test_a_dry_run_started_beside_a_live_run_refuses_and_the_run_goes_on(start_process, bus_args, tmp_path):
+    """It used to bring the drive up (NMT pre-operational, SDO), which took the live run's drive over:
+    "left OPERATIONAL", the drive keeping torque ~47 ms (issue 18.7)."""
+    duration = 10.0 if bus_args[0][1] == "socketcan" else 40.0     # (the dry run takes a minute to start under emulation)
+    cfg = write(tmp_path, "c.toml", SLOW_OK + f"\n[trajectory]\nduration = {duration}\n")
+    rig = start_process("rig", *bus_args[0], "--lockstep", "--config", cfg, "--no-telemetry")
+    live = start_process("control", *bus_args[0], "--lockstep", "--config", cfg, "--case", "5", "--no-telemetry",
+                         "--run-dir", str(tmp_path / "live"))
+    live.wait_line(lambda s: s.startswith("progress t="), timeout=300)
+    dry = start_process("control", *bus_args[0], "--config", cfg, "--dry-run", "--duration", "2", "--no-telemetry")
+    dry.p.wait(timeout=120)
+    still_running = live.p.poll() is None
+    live.p.wait(timeout=1200)
+    live.stop()
+    dry.stop()
+    rig.stop()
+    assert dry.p.returncode == 2 and "another master is running this rig: 0x080" in dry.output, dry.output
+    assert live.p.returncode == 0, live.output       # not taken over ("left OPERATIONAL", exit 3)
+    assert still_running, "the live run ended before the dry run had started: make it longer"

@@ -27,13 +27,34 @@ TOLERANT = f"[safety]\nsensor_timeout_periods = {TIMEOUT_PERIODS}.0\n"
 RIG_WATCHDOG = ("--watchdog-ms", "300")
 
 
-def skip_if_the_host_starved_the_loop(res, limit_ms: float = 20.0) -> None:
-    """A loop the host stopped for tens of ms (measured: 107 ms once in a CI run on this 2-core host)
-    applies one command for that long: its Table II no longer measures the controller. Say so."""
-    worst = res["timing"]["wake_jitter_us"]["max"] / 1e3
+def host_starvation(res, limit_ms: float = 20.0) -> str | None:
+    """Why this real-time run measured the host rather than the controller, else None. A loop the
+    host stopped for tens of ms (measured: 107 ms once in a CI run on this 2-core host) applies one
+    command for that long, and a rig starved past the sensor timeout is rightly stopped as silent."""
+    worst = (res["timing"]["wake_jitter_us"]["max"] or 0.0) / 1e3
     if worst > limit_ms:
-        pytest.skip(f"the host stalled the control loop for {worst:.0f} ms ({res['timing']['overruns']} overruns): "
-                    "a real-time comparison of Table II is not meaningful for this run")
+        return f"the host stalled the control loop for {worst:.0f} ms ({res['timing']['overruns']} overruns)"
+    if not res["complete"] and " silent: " in res["result"]:
+        return res["result"]
+    return None
+
+
+def clean_realtime_run(run_once, attempts: int = 5, limit_ms: float = 20.0, pause_s: float = 5.0):
+    """`run_once(tag)` -> (ctl, rig, res, data), repeated until the host leaves a run alone; returns
+    the tag and what `run_once` gave. Fails when none of `attempts` is clean. Any other stop is the
+    test's to judge, never a retry. (A CI run saw three stalled runs in a row, 22-65 ms, within a
+    minute of a busy neighbour: the later attempts wait a little first.)"""
+    seen = []
+    for i in range(attempts):
+        if i:
+            time.sleep(pause_s)
+        tag = f"try{i}"
+        out = run_once(tag)
+        why = host_starvation(out[2], limit_ms)
+        if why is None:
+            return tag, out
+        seen.append(why)
+    pytest.fail(f"no clean real-time run in {attempts} attempts on this host: " + "; ".join(seen))
 
 
 def realtime_only(bus_args):
@@ -140,7 +161,7 @@ def test_lockstep_stops_and_keeps_the_recording_when_the_rig_dies(start_process,
     rig = start_process("rig", *bus_args[0], "--lockstep")
     ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(tmp_path / "k"),
                         "--config", cfg)
-    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 0.5, timeout=300)
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 0.55, timeout=300)    # (t=0.50 is printed from 0.495 s)
     rig.p.kill()
     ctl.p.wait(timeout=120)
     ctl.stop()
@@ -178,11 +199,15 @@ def test_lockstep_soft_limit_stops_before_the_trolley_passes_it(start_process, b
 def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_process, bus_args, tmp_path):
     realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
-    ctl, rig = run_pair(start_process, bus_args, tmp_path, "rt", lockstep=False, config=cfg, timeout=120)
+
+    def once(tag):
+        ctl, rig = run_pair(start_process, bus_args, tmp_path, tag, lockstep=False, config=cfg, timeout=120)
+        return (ctl, rig, *load_run(tmp_path / tag))
+
+    tag, (ctl, rig, res, data) = clean_realtime_run(once)
+    run_dir = tmp_path / tag
     assert ctl.p.returncode == 0, ctl.output
-    res, data = load_run(tmp_path / "rt")
     assert res["cycles"] == 15001
-    skip_if_the_host_starved_the_loop(res)
     off = run_offline(load_config(), 5).metrics
     m = res["metrics"]
     # Real time differs from lockstep only by sampling phase and up to ~1 ms of transport delay
@@ -198,10 +223,12 @@ def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_
     t = res["timing"]
     for key in ("median", "p99", "p99.9", "max"):
         assert t["wake_jitter_us"][key] is not None and t["wake_jitter_us"][key] >= 0
-    assert t["latency_us"]["measured"] > 10000
-    timing = read_csv(tmp_path / "rt" / "timing.csv")
+    # a command is measured when an ENCODER frame shows it applied before the next one supersedes it:
+    # with two free-running 1 kHz clocks, how often depends on their phase (55-85 % seen)
+    assert t["latency_us"]["measured"] > 0.4 * res["cycles"]
+    timing = read_csv(run_dir / "timing.csv")
     assert np.count_nonzero(~np.isnan(timing["wake_jitter_us"])) == 15001
-    disable_commands_at_end(check_recording_complete(tmp_path / "rt", res, data))
+    disable_commands_at_end(check_recording_complete(run_dir, res, data))
     assert rig.summary()["last_command_flags"] == 0
 
 
@@ -236,8 +263,11 @@ def test_realtime_silent_rig_stops_within_the_sensor_timeout(start_process, bus_
     assert res["result"].startswith(("encoder silent", "PSD camera silent")), res["result"]
     frames = check_recording_complete(tmp_path / how, res, data)
     # the timeout (TIMEOUT_PERIODS periods), plus one period to notice, plus a margin for a loaded
-    # 2-core host (a CI run saw 168 ms while other jobs ran): well short of any other stop's time
-    assert TIMEOUT_PERIODS * 0.001 - 0.002 <= stop_delay(frames) < TIMEOUT_PERIODS * 0.001 + 0.001 + 0.25
+    # 2-core host (a CI run saw 168 ms while other jobs ran): well short of any other stop's time.
+    # Below: a sample is stamped at its cycle's wake-up and bus.log stamps it when read, which a
+    # host that preempts the loop between the two puts later (CI saw 245.6 ms for 250): 10 % off,
+    # still far from a timeout in the wrong unit or not applied.
+    assert 0.9 * TIMEOUT_PERIODS * 0.001 <= stop_delay(frames) < TIMEOUT_PERIODS * 0.001 + 0.001 + 0.25
 
 
 def test_realtime_injected_fault_and_sway_limit_stop_the_run(start_process, bus_args, tmp_path):

@@ -118,6 +118,26 @@ def test_on_sync_silence_counts_from_the_first_unanswered_sync():
     assert r.crank_angle.t_sample == 0.044 and list(r.crank_angle.pending) == [0.045]
 
 
+def test_a_controller_that_woke_late_does_not_blame_the_rig_for_the_time_it_was_away_itself():
+    r = reading(t=0.0)
+    for smp in (r.crank_angle, r.sway_angle):
+        smp.sync_driven = True
+    r.crank_angle.pending.append(0.040)                  # a SYNC at 40 ms, then the host stopped us
+    assert sup().check(r, 0.052, True).startswith("encoder silent: no answer to SYNC for 12.0 ms")
+    assert sup().check(r, 0.052, True, late=0.0105) is None          # we were 10.5 ms late: 1.5 ms heard
+    assert sup().check(r, 0.052, True, late=0.006).startswith("encoder silent: no answer to SYNC for 6.0 ms")
+    own = reading(t=0.040)                               # a sensor on its own clock: the same rule
+    assert sup().check(own, 0.0465, True, late=0.002) is None
+    assert sup().check(own, 0.0465, True).startswith("encoder silent: no valid frame for 6.5 ms")
+
+
+def test_rejected_frames_are_named_in_a_silence_stop():
+    r = reading(t=0.0)
+    r.sway_angle.rejected_since = "frames of DBC message X arrive but are rejected (7 bad_crc since the last good one)"
+    r.crank_angle.t = 0.01
+    assert sup().check(r, 0.0101, True).endswith("(7 bad_crc since the last good one)")
+
+
 def test_answers_on_sync_are_judged_by_the_syncs_they_answer_not_by_when_they_were_read():
     """Seen on the bus: the controller stalled 5.5 ms, then read two answers 0.34 ms apart whose
     SYNCs went out 5.6 ms apart; the trolley moved 2 mm between them at 0.36 m/s. Plausible."""

@@ -1,0 +1,51 @@
+"""Attacks on the CANopen path from another node on the bus (issue 18.1): frames only the master
+may send (NMT, SDO requests to its drive, SYNC) stop the run with the frame named, the drive ends
+disabled, and the frame is in bus.log. Lockstep, so the same test runs in the VM lane too."""
+import time
+
+import can
+import pytest
+
+from drivers.bus import open_bus
+from tests.conftest import progress_time
+from tests.hil.process.test_control import check_recording_complete, load_run, short_if_emulated
+from tests.hil.process.test_lab_rig import lab
+
+
+@pytest.mark.parametrize("cid, data, words", [
+    (0x000, b"\x80\x01", "an NMT command from another node on the bus: 000#8001"),        # node 1 to PRE-OPERATIONAL
+    (0x000, b"\x02\x00", "an NMT command from another node on the bus: 000#0200"),        # every node to STOPPED
+    (0x601, bytes.fromhex("2375600000e09304"), "an SDO request to CiA 402 drive node 1 from another node on the bus: "
+                                               "601#2375600000E09304"),              # 0x6075 = 300 A
+    (0x080, b"", "a second SYNC producer from another node on the bus: 080#"),
+])
+def test_a_frame_only_the_master_may_send_stops_the_run_and_is_recorded(start_process, bus_args, tmp_path, cid, data,
+                                                                      words):
+    if bus_args[0][1] == "socketcan" and data != b"\x80\x01":
+        pytest.skip("the detection does not depend on the bus: under emulation (minutes a run) one attack runs")
+    cfg = lab(tmp_path, extra=short_if_emulated(bus_args))
+    attacker = open_bus(bus_args[1])
+    try:
+        rig = start_process("rig", *bus_args[0], "--lockstep", "--config", cfg)
+        ctl = start_process("control", *bus_args[0], "--lockstep", "--config", cfg, "--case", "5",
+                            "--run-dir", str(tmp_path / "a"))
+        ctl.wait_line(lambda s: (progress_time(s) or 0) >= 1.0, timeout=600)
+        t_attack = time.time()                 # the wall clock bus.log's timestamps are on
+        attacker.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+        ctl.p.wait(timeout=600)
+    finally:
+        attacker.shutdown()
+    rig.stop()
+    res, rows = load_run(tmp_path / "a")
+    assert ctl.p.returncode == 3 and not res["complete"], ctl.output
+    assert words in res["result"], res["result"]
+    s = rig.summary()
+    assert s["state_at_exit"] != "ENABLED" and s["final_state"] != "ENABLED", s
+    check_recording_complete(tmp_path / "a", res, rows)
+    text = f"{cid:03X}#{data.hex().upper()}"
+    logged = [line.split() for line in (tmp_path / "a" / "bus.log").read_text().splitlines()]
+    # (on vcan every frame from this host is flagged T, so the direction cannot tell the attacker's copy)
+    if cid == 0x080:                           # this controller sends SYNC too: every one the rig got is logged
+        assert sum(x[2] == text for x in logged) == s["syncs"], "the spoofed SYNC is not in bus.log"
+    else:                                      # nothing this controller sends after start-up
+        assert any(x[2] == text and float(x[0].strip("()")) >= t_attack for x in logged), "not in bus.log"
