@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import socket
 import sys
 import time
 from dataclasses import dataclass, field
@@ -169,6 +170,28 @@ def open_bus(cfg: BusConfig = BusConfig(), warn=None) -> can.BusABC:
     if kw["interface"] == "udp_multicast":
         (warn or (lambda t: print(f"warning: {t}", file=sys.stderr, flush=True)))(UDP_WARNING)
     try:
-        return can.Bus(**kw)
+        bus = can.Bus(**kw)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise BusError(f"cannot open CAN bus {describe(kw)}: {exc}") from exc
+    if kw["interface"] == "udp_multicast":
+        _grow_udp_buffer(bus)
+    return bus
+
+
+UDP_RCVBUF = 8 << 20    # 8 MiB: ~8 s of frames at 1 kHz with a junk flood beside them
+
+
+def _grow_udp_buffer(bus) -> None:
+    """A datagram costs ~1 KiB of the socket's buffer however short: the default 208 KiB holds
+    0.2 s of a 1 kHz exchange with 400 junk datagrams/s beside it, so a process the host held up
+    for longer lost real frames (a lockstep run then waited for an answer that never came). Forced
+    past net.core.rmem_max where permitted (CAP_NET_ADMIN), else as far as that allows."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None:
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, UDP_RCVBUF)
+            return
+        except OSError:
+            continue

@@ -102,3 +102,20 @@ def test_the_old_bus_opt_spelling_still_works_with_a_deprecation_warning():
     warned = []
     cfg = bus_config_from_args(build_parser().parse_args(["rig", "--bus-opt", "port=43200"]), warn=warned.append)
     assert cfg.options["port"] == 43200 and "--bus-kwargs" in warned[0]
+
+
+def test_a_udp_multicast_reader_held_up_for_a_while_loses_no_frame(udp_bus_args):
+    """4000 frames (4 s at 1 kHz) sent while the reader is not reading: all there when it reads.
+    python-can's default socket buffer held about 200 of them (a lockstep run beside a junk flood
+    then lost an answer and stopped)."""
+    rx, tx = open_bus(udp_bus_args[1], warn=lambda t: None), open_bus(udp_bus_args[1], warn=lambda t: None)
+    try:
+        for k in range(4000):
+            tx.send(can.Message(arbitration_id=0x100, data=k.to_bytes(2, "little"), is_extended_id=False))
+        got = []
+        while (m := rx.recv(0.5)) is not None:
+            got.append(int.from_bytes(m.data, "little"))
+        assert got == list(range(4000)), f"{len(got)} of 4000 frames read"
+    finally:
+        rx.shutdown()
+        tx.shutdown()
