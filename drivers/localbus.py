@@ -90,6 +90,21 @@ def _pid_alive(sock_name: str) -> bool:
     return True
 
 
+_SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29)     # Linux; struct timeval in SCM_TIMESTAMP
+_TIMEVAL = struct.Struct("@ll")
+_ANC_SPACE = socket.CMSG_SPACE(_TIMEVAL.size)
+
+
+def _kernel_time(anc) -> float:
+    """The kernel's time of a received frame: when the sender queued it to this socket (a stalled
+    reader still sees when the frame came, as on SocketCAN); the time of reading where it is absent."""
+    for level, kind, data in anc:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(data) >= _TIMEVAL.size:
+            sec, usec = _TIMEVAL.unpack_from(data)
+            return sec + usec * 1e-6
+    return time.time()
+
+
 def pack(msg: can.Message) -> bytes:
     flags = ((_EXT if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0)
              | (_ERR if msg.is_error_frame else 0) | (_FD if msg.is_fd else 0)
@@ -229,6 +244,10 @@ class LocalBus(can.BusABC):
                 c.setsockopt(socket.SOL_SOCKET, opt, 1 << 20)
             except OSError:
                 pass
+        try:    # the kernel stamps each frame when it is queued to us, as SocketCAN does
+            c.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMP, 1)
+        except OSError:
+            pass
 
     def _accept(self) -> None:
         while True:
@@ -287,14 +306,14 @@ class LocalBus(can.BusABC):
             self._refresh_peers()
             for key, c in list(self._conns.items()):
                 try:
-                    buf = c.recv(4096)
+                    buf, anc, _, _ = c.recvmsg(4096, _ANC_SPACE)
                 except (BlockingIOError, InterruptedError):
                     continue
                 except ConnectionResetError:
                     # the peer closed with frames of ours unread; frames it sent before closing are
                     # still queued here and come next (dropping now would lose its last frames)
                     try:
-                        buf = c.recv(4096)
+                        buf, anc, _, _ = c.recvmsg(4096, _ANC_SPACE)
                     except (BlockingIOError, InterruptedError):
                         continue
                     except OSError:
@@ -310,7 +329,7 @@ class LocalBus(can.BusABC):
                 if msg is None:
                     self.rx_malformed += 1
                     continue
-                msg.timestamp = time.time()   # receive time, as SocketCAN reports it
+                msg.timestamp = _kernel_time(anc)   # when it reached us, as SocketCAN reports it
                 msg.is_rx = True
                 return msg, False
             wait = None if end is None else end - time.monotonic()

@@ -19,6 +19,10 @@ class RealtimeConfig:
     freeze_gc: bool = True       # gc.freeze() + gc.disable() for the run
     spin_us: float = 100.0       # busy-wait the last part of each period [us] (both processes spin: keep it short)
     gil_switch_us: float = 100.0  # sys.setswitchinterval for the run; 0 keeps CPython's 5 ms
+    helper_sched_priority: int = 1  # the helper threads (telemetry, recording monitor, progress) at SCHED_FIFO
+                                    # this priority for the run, below the loop and above normal processes: a
+                                    # helper holding the GIL must not wait for a busy neighbour's time slice
+                                    # while the loop waits for the GIL (0: they stay at the normal scheduler)
 
     def __post_init__(self) -> None:
         require(0 <= self.sched_priority <= 99, "realtime.sched_priority", self.sched_priority, "must be in [0, 99]")
@@ -26,6 +30,13 @@ class RealtimeConfig:
                 "must be in [0, 99]")
         require(self.cpu >= -1, "realtime.cpu", self.cpu, "must be a CPU number or -1")
         require(0 <= self.spin_us <= 5000, "realtime.spin_us", self.spin_us, "must be in [0, 5000] us")
+        require(0 <= self.helper_sched_priority <= 99, "realtime.helper_sched_priority", self.helper_sched_priority,
+                "must be in [0, 99]")
+        for name in ("sched_priority", "rig_sched_priority"):
+            loop = getattr(self, name)
+            require(self.helper_sched_priority < loop or loop == 0 or self.helper_sched_priority == 0,
+                    "realtime.helper_sched_priority", self.helper_sched_priority,
+                    f"must be below realtime.{name} ({loop}): a helper must never preempt its loop")
         require(0 <= self.gil_switch_us <= 5000, "realtime.gil_switch_us", self.gil_switch_us, "must be in [0, 5000] us")
 
 

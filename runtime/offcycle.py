@@ -2,7 +2,8 @@
 
 The cycle only calls `offer()`: a deque append (atomic under the GIL, no lock, no wake-up of the
 worker), or, when the queue is full, a drop that is counted. The worker polls every `poll_s` and
-runs at normal priority, so a slow disk or a slow subscriber cannot delay a control cycle.
+runs below the loop (the normal scheduler, or SCHED_FIFO 1 bounded by runtime.realtime.promote_helpers),
+so a slow disk or a slow subscriber cannot delay a control cycle.
 Telemetry uses this (the recording is written by processes of its own: runtime/offprocess.py).
 """
 from __future__ import annotations
@@ -30,6 +31,7 @@ class BoundedWorker:
         self.handled = 0
         self.errors = 0
         self.last_error: str | None = None
+        self.budget = None                  # runtime.realtime.HelperBudget, once the thread runs
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -59,10 +61,16 @@ class BoundedWorker:
             self.errors += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
 
+    @property
+    def thread(self) -> threading.Thread:
+        return self._thread
+
     def _run(self) -> None:
-        from runtime.realtime import background_thread
+        from runtime.realtime import HelperBudget, background_thread
         background_thread()
+        budget = self.budget = HelperBudget()
         while not self._closing.is_set():
+            budget.check()
             items = self._take_all()
             if items:
                 self._process(items)

@@ -9,6 +9,7 @@ import ctypes
 import gc
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -25,6 +26,7 @@ class RealtimeSetup:
     _old_sched: tuple | None = None
     _gc_was_enabled: bool = True
     _old_switch: float | None = None
+    _helpers: list = field(default_factory=list)      # threads promote_helpers put at SCHED_FIFO
 
     def _ok(self, text: str) -> None:
         self.report.append(f"{text}: ok")
@@ -104,6 +106,13 @@ def restore_realtime(rt: RealtimeSetup) -> None:
             os.sched_setscheduler(0, rt._old_sched[0], rt._old_sched[1])
         except OSError:
             pass
+    for t in rt._helpers:
+        try:
+            if t.is_alive():
+                os.sched_setscheduler(t.native_id, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass                # ended in between
+    rt._helpers.clear()
     if rt._old_switch is not None:
         sys.setswitchinterval(rt._old_switch)
     if rt._gc_was_enabled:
@@ -117,6 +126,61 @@ def background_thread() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
         pass
+
+
+HELPER_CPU_SHARE = 0.25   # a helper using more of a CPU than this over HELPER_WINDOW_S leaves SCHED_FIFO
+HELPER_WINDOW_S = 1.0
+
+
+def promote_helpers(rt: RealtimeSetup, cfg: RealtimeConfig, helpers) -> None:
+    """Put the run's helpers' threads (objects with `.thread` and `.budget`) at SCHED_FIFO
+    `cfg.helper_sched_priority` (below the loop, above normal processes), only where the loop itself got
+    SCHED_FIFO; `restore_realtime` puts them back. Why: the loop waits for the GIL whenever a
+    helper holds it, and a helper at the normal scheduler holding it can lose its CPU to any busy process
+    for a whole time slice (seen: sensors "silent" for 5-6 ms at load 4). Each helper bounds itself
+    (`HelperBudget`), so a helper that cannot keep up never starves the host."""
+    if cfg.helper_sched_priority == 0 or rt._old_sched is None:
+        return
+    names = []
+    for h in helpers:
+        t, end = h.thread, time.monotonic() + 2.0
+        while h.budget is None and t.is_alive() and time.monotonic() < end:
+            time.sleep(0.001)     # past its own background_thread(), which would undo this
+        if t.native_id is None or not t.is_alive():
+            continue
+        try:
+            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(cfg.helper_sched_priority))
+            names.append(t.name)
+            rt._helpers.append(t)
+        except OSError as exc:
+            rt._skip(f"helper thread {t.name} at SCHED_FIFO {cfg.helper_sched_priority}", f"{type(exc).__name__}: {exc}")
+    if names:
+        rt._ok(f"helper threads {', '.join(names)} at SCHED_FIFO {cfg.helper_sched_priority}, each bounded to "
+               f"{HELPER_CPU_SHARE:.0%} of a CPU")
+
+
+class HelperBudget:
+    """Kept by a helper thread, `check()` at each of its wake-ups: once the thread used more than `share` of
+    a CPU over a window while at SCHED_FIFO, it goes back to the normal scheduler for the rest of the run
+    (`dropped` says why). A FIFO thread that cannot keep up never yields to normal processes: in the
+    emulating VM a telemetry worker at FIFO 1 starved `hil scan` for minutes."""
+
+    def __init__(self, share: float = HELPER_CPU_SHARE, window_s: float = HELPER_WINDOW_S,
+                 clock=time.monotonic, cpu=time.thread_time):
+        self.share, self.window_s, self._clock, self._cpu = share, window_s, clock, cpu
+        self._t0, self._c0 = clock(), cpu()
+        self.dropped: str | None = None
+
+    def check(self) -> None:
+        now = self._clock()
+        if self.dropped is not None or now - self._t0 < self.window_s:
+            return
+        used = (self._cpu() - self._c0) / (now - self._t0)
+        self._t0, self._c0 = now, self._cpu()
+        if used > self.share and os.sched_getscheduler(0) == os.SCHED_FIFO:
+            background_thread()
+            self.dropped = (f"{threading.current_thread().name} used {used:.0%} of a CPU over {self.window_s:g} s: "
+                            f"back to the normal scheduler")
 
 
 def wait_until(deadline: float, spin_s: float, clock=time.monotonic) -> float:

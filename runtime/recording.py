@@ -179,6 +179,7 @@ class CsvStream:
             "n_rows": n_rows, "timing_lag": timing_lag, "period": period})
         self.error: str | None = None
         self._done = threading.Event()
+        self.budget = None                  # runtime.realtime.HelperBudget, once the thread runs
         self._thread = threading.Thread(target=self._run, name="csv", daemon=True)
         if wait:
             self.started()
@@ -222,10 +223,16 @@ class CsvStream:
             elif not log.writer_alive():
                 proc.recording_error = "writing bus.log: the writer process ended early"
 
+    @property
+    def thread(self) -> threading.Thread:
+        return self._thread
+
     def _run(self) -> None:
-        from runtime.realtime import background_thread
+        from runtime.realtime import HelperBudget, background_thread
         background_thread()
+        budget = self.budget = HelperBudget()
         while not self._done.wait(self.period):
+            budget.check()
             self._check()
 
     def close(self) -> dict:

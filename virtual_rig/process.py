@@ -26,7 +26,7 @@ import can
 from controller.errors import require
 from drivers.bus import ReceiveErrors
 from drivers.protocol_v1.codec import FaultCode, RigState
-from runtime.realtime import apply_realtime, demote, restore_realtime, wait_until
+from runtime.realtime import apply_realtime, demote, promote_helpers, restore_realtime, wait_until
 from virtual_rig.config import RigProcessConfig
 from virtual_rig.drive import DriveModel
 from virtual_rig.plant import CranePlant
@@ -176,6 +176,8 @@ class RigProcess:
         self._periodic(time.monotonic())
         rt_cfg = dataclasses.replace(self.exp.realtime, sched_priority=self.exp.realtime.rig_sched_priority)
         rt = None if self.run_cfg.lockstep else apply_realtime(rt_cfg)
+        if rt is not None and self.telemetry is not None:
+            promote_helpers(rt, rt_cfg, [self.telemetry.worker])
         self._rt = rt
         self.realtime_report = rt.report if rt else []
         t_start = time.monotonic()
@@ -308,14 +310,26 @@ class RigProcess:
                 t_timers = t
 
     def _take(self, msg: can.Message, t: float) -> None:
-        """Real time: one received frame; a SYNC advances the plant to now, applies the pending
-        command and samples at once."""
+        """Real time: one received frame; a SYNC advances the plant to the time it came (the bus's
+        timestamp), applies the pending command and samples at once."""
         if self._on_frame(msg, t) == "sync":
-            self._advance_to(t)
+            self._advance_to(self._came_at(msg, t))     # the nodes' own clocks stay on t: never backwards
             for n in self.nodes:
                 n.on_sync(t)
             self._status_if_changed()
             self._publish(self.camera.latest, True)
+
+    def _came_at(self, msg: can.Message, t: float) -> float:
+        """When the frame came, on the monotonic clock: its bus timestamp (the kernel's, on SocketCAN,
+        udp_multicast and crane_local) rather than when this process got to it. A rig held up for
+        10 ms that then answers the SYNCs queued meanwhile samples the plant at each SYNC, as a drive
+        does, not 10 ms later: the controller would see the trolley jump (a false plausibility stop
+        seen at load 4). Never before the plant's last step, never after `t`."""
+        ts = msg.timestamp
+        if not ts or ts != ts:
+            return t
+        came = ts - (time.time() - time.monotonic())     # bus timestamps are on the wall clock
+        return t if not 0.0 < t - came <= 1.0 else max(self._t_plant, came)
 
     def _advance_to(self, t: float) -> None:
         """Sync mode: integrate the plant up to wall time `t` (at rest before the first ENABLE) and

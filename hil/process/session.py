@@ -27,7 +27,7 @@ from controller.errors import ConfigError
 from drivers.device import open_devices
 from hil.config import ExperimentConfig, to_dict, to_toml
 from hil.process.control import ControlProcess, ControlRunConfig
-from runtime.realtime import apply_realtime, background_thread, restore_realtime
+from runtime.realtime import HelperBudget, apply_realtime, background_thread, promote_helpers, restore_realtime
 from hil.process.control import TIMING_COLUMNS
 from runtime.recording import BusLog, CsvStream, TappedBus
 from hil.offline.simulate import metrics_of
@@ -107,6 +107,8 @@ class Progress(threading.Thread):
         super().__init__(name="progress", daemon=True)
         self.proc, self.out, self.period = proc, out, period
         self.done = threading.Event()
+        self.budget = None
+        self.thread = self          # as runtime.realtime.promote_helpers sees a helper
 
     def line(self) -> str | None:
         p = self.proc
@@ -122,7 +124,9 @@ class Progress(threading.Thread):
 
     def run(self) -> None:
         background_thread()
+        budget = self.budget = HelperBudget()
         while not self.done.wait(self.period):
+            budget.check()
             text = self.line()
             if text:
                 self.out(text)
@@ -222,15 +226,17 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     rt = None
+    shower = Progress(proc, out) if progress else None
+    if shower:
+        shower.start()
+    helpers = [csvs, *([tel.worker] if tel is not None else []), *([shower] if shower else [])]
     if not run.lockstep:
         rt = apply_realtime(exp.realtime)
+        promote_helpers(rt, exp.realtime, helpers)
         for line in rt.report:
             out(f"realtime: {line}")
         for w in rt.warnings:
             print(f"warning: {w}", file=sys.stderr, flush=True)
-    shower = Progress(proc, out) if progress else None
-    if shower:
-        shower.start()
     t0 = time.monotonic()
     try:
         reason = proc.run()
@@ -260,7 +266,8 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         "error_frames": dev["error_frames"], "bus_fault": dev["bus_fault"],
         "devices": {k: v for k, v in dev.items() if isinstance(v, dict)},
         "csv": csv_stats, "bus_log": recording, "telemetry": telemetry,
-        "realtime": rt.report if rt else ["lockstep: no real-time set-up"],
+        "realtime": (rt.report + [h.budget.dropped for h in helpers if h.budget and h.budget.dropped]
+                     if rt else ["lockstep: no real-time set-up"]),
         "events": proc.events,
         "run_info": info,
         # timeseries.csv's time 0 on the wall clock (UTC): its rows are at this + time

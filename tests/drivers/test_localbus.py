@@ -30,6 +30,31 @@ def drain(bus, timeout=0.1):
     return out
 
 
+def test_a_frame_read_late_carries_the_time_it_came_not_the_time_it_was_read(root):
+    """As SocketCAN's kernel timestamps: a stalled reader (the rig behind its clock) must still see
+    when each SYNC came, or it samples the plant at the wrong time."""
+    a, b = LocalBus("ch"), LocalBus("ch")
+    try:
+        b.recv(0.05)                              # b has a's connection
+        t_sent = []
+        for i in range(3):
+            t_sent.append(time.time())
+            a.send(msg(0x80 + i, b""))
+            time.sleep(0.1)
+        got = drain(b)
+        t_read = time.time()
+        assert [m.arbitration_id for m in got] == [0x80, 0x81, 0x82]
+        for m, t in zip(got, t_sent):
+            assert 0 <= m.timestamp - t < 0.05, (m.timestamp - t, t_read - m.timestamp)
+        t = time.time()
+        a.send(can.Message(arbitration_id=1, data=b"", timestamp=12345.0))
+        (m,) = drain(b)
+        assert 0 <= m.timestamp - t < 0.05, "the sender's own timestamp was taken"
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 def test_every_other_node_gets_each_frame_once_and_none_its_own(root):
     a, b = LocalBus("ch"), LocalBus("ch")
     other = LocalBus("elsewhere")

@@ -27,10 +27,13 @@ TOLERANT = f"[safety]\nsensor_timeout_periods = {TIMEOUT_PERIODS}.0\n"
 RIG_WATCHDOG = ("--watchdog-ms", "300")
 
 
-def host_starvation(res, limit_ms: float = 20.0) -> str | None:
+def host_starvation(res, limit_ms: float = 40.0) -> str | None:
     """Why this real-time run measured the host rather than the controller, else None. A loop the
     host stopped for tens of ms (measured: 107 ms once in a CI run on this 2-core host) applies one
-    command for that long, and a rig starved past the sensor timeout is rightly stopped as silent."""
+    command for that long, and a rig starved past the sensor timeout is rightly stopped as silent.
+    40 ms: on a host whose bare SCHED_FIFO sleep loop alone misses 4 % of its 1 ms wake-ups
+    (Dec 2026), protocol v1 runs stalled 8-32 ms still matched lockstep within 0.5 mm; five in a
+    row stalled 29-64 ms."""
     worst = (res["timing"]["wake_jitter_us"]["max"] or 0.0) / 1e3
     if worst > limit_ms:
         return f"the host stalled the control loop for {worst:.0f} ms ({res['timing']['overruns']} overruns)"
@@ -39,7 +42,7 @@ def host_starvation(res, limit_ms: float = 20.0) -> str | None:
     return None
 
 
-def clean_realtime_run(run_once, attempts: int = 5, limit_ms: float = 20.0, pause_s: float = 5.0):
+def clean_realtime_run(run_once, attempts: int = 5, limit_ms: float = 40.0, pause_s: float = 5.0):
     """`run_once(tag)` -> (ctl, rig, res, data), repeated until the host leaves a run alone; returns
     the tag and what `run_once` gave. Fails when none of `attempts` is clean. Any other stop is the
     test's to judge, never a retry. (A CI run saw three stalled runs in a row, 22-65 ms, within a
@@ -230,6 +233,8 @@ def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_
     assert np.count_nonzero(~np.isnan(timing["wake_jitter_us"])) == 15001
     disable_commands_at_end(check_recording_complete(run_dir, res, data))
     assert rig.summary()["last_command_flags"] == 0
+    if "SCHED_FIFO priority 80: ok" in res["realtime"]:       # the helpers follow the loop below it
+        assert any(r.startswith("helper threads csv") and r.endswith(": ok") for r in res["realtime"]), res["realtime"]
 
 
 def stop_delay(frames) -> float:

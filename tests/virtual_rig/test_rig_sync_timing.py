@@ -1,0 +1,75 @@
+"""The rig in real time with SYNC (virtual_rig/process.py), in-process: a SYNC is answered with the
+plant as it was when the SYNC came, also when the rig gets to it late (a starved host)."""
+import math
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from hil.config import load_config
+from virtual_rig.process import RigProcess, RigRunConfig
+
+LAB = Path(__file__).resolve().parents[2] / "examples" / "lab.toml"
+
+
+class _Quiet(can.BusABC):
+    """Takes every frame, delivers none."""
+
+    def __init__(self):
+        super().__init__(channel="quiet")
+
+    def send(self, msg, timeout=None):
+        pass
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+@pytest.fixture
+def swinging_rig():
+    """A rig whose load swings freely from 2 deg (drive disabled, trolley on its brake)."""
+    exp = load_config(LAB, {"rig": {"initial_sway": math.radians(2.0)}}).rig_process()
+    assert exp.device.sync.enabled, "examples/lab.toml runs on SYNC"
+    bus = _Quiet()
+    rig = RigProcess(exp, RigRunConfig(), bus)
+    rig.t_enable = rig._t_plant = time.monotonic()   # the plant runs from here
+    yield rig
+    bus.shutdown()
+
+
+def answer_syncs(rig: RigProcess, delay_s: float, n: int = 20, period: float = 0.001) -> list[tuple[float, float]]:
+    """SYNCs every `period` on the bus's clock, each processed `delay_s` after it came: the plant's
+    (time, sway angle) at each answer."""
+    t0_mono, t0_wall = rig._t_plant, time.time()
+    out = []
+    for k in range(1, n + 1):
+        sync = can.Message(arbitration_id=rig.sync_id, data=b"", is_extended_id=False,
+                           timestamp=t0_wall + k * period)
+        rig._take(sync, t0_mono + k * period + delay_s)
+        out.append((rig.plant.state.t, rig.plant.state.theta))
+    return out
+
+
+@pytest.mark.parametrize("delay_ms", [0.0, 20.0])
+def test_each_sync_is_answered_with_the_plant_at_the_time_the_sync_came(swinging_rig, delay_ms):
+    rig = swinging_rig
+    got = answer_syncs(rig, delay_ms * 1e-3)
+    times = [t for t, _ in got]
+    # the plant advanced one SYNC period per SYNC, not by the processing delay: 20 ms late, the
+    # first answer would be 21 ms into the swing
+    for k, t in enumerate(times, start=1):
+        assert t == pytest.approx(k * 1e-3, abs=1.5e-3), (k, times)
+    # and the sway is the free pendulum's at that time: theta0 cos(w t), w^2 ~ g/l (the trolley is held)
+    cfg = rig.exp.rig
+    w = math.sqrt(cfg.gravity / cfg.rope_length)
+    for t, th in got:
+        assert th == pytest.approx(math.radians(2.0) * math.cos(w * t), abs=1e-5)
+
+
+def test_a_sync_with_no_or_an_implausible_timestamp_is_taken_when_it_is_read(swinging_rig):
+    rig = swinging_rig
+    t = rig._t_plant + 0.004
+    for ts in (0.0, float("nan"), time.time() + 5.0, time.time() - 5.0):
+        msg = can.Message(arbitration_id=rig.sync_id, data=b"", is_extended_id=False, timestamp=ts)
+        assert rig._came_at(msg, t) == t, ts
