@@ -65,18 +65,27 @@ class Supervisor:
             return f"sway_angle {math.degrees(th.value):.2f} deg beyond the limit +-{s.sway_limit_deg} deg"
         return None
 
+    def _span(self, smp, prev_seq: int, prev_t: float) -> tuple[int, float]:
+        """(frames, seconds) between two samples of one sensor, as the plant saw them.
+        On SYNC: the SYNCs they answer went out that far apart (the drive samples at the SYNC; the
+        counter is this side's count of answers). On the sensor's own clock: the sample numbers, but
+        never more than the arrivals show plus the longest a frame may be held up on the way (the
+        sensor timeout): a spoofer who steps the counter by 100 buys 100 periods of travel only if it
+        also waits for them. At least one period either way (a backlog read at once)."""
+        frames = max(smp.seq - prev_seq, 1)
+        by_count, by_time = frames * smp.period, smp.t_sample - prev_t
+        if smp.sync_driven:
+            return frames, max(by_count, by_time)
+        return frames, max(smp.period, min(by_count, by_time + self.sensor_timeout))
+
     def _plausible(self, q, x: float, th) -> str | None:
-        """A sample the plant cannot produce since the previous one is spoofed or corrupt (latched).
-        The time allowed between two samples is the longer of their sample periods (from the sample
-        numbers) and their sampling times apart (on SYNC: the SYNCs they answer; else their arrivals),
-        so a late SYNC, or a reader that was late itself, is not taken for a spoof."""
+        """A sample the plant cannot produce since the previous one is spoofed or corrupt (latched)."""
         if self._implausible:
             return self._implausible
         s, prev = self.s, self._x_prev
         if prev is None or q.seq != prev[0]:
             if prev is not None:
-                frames = max(q.seq - prev[0], 1)
-                span = max(frames * q.period, q.t_sample - prev[2])
+                frames, span = self._span(q, prev[0], prev[2])
                 dx = abs(x - prev[1])
                 if dx > s.max_trolley_speed * span + self._slack:
                     self._implausible = (
@@ -87,8 +96,7 @@ class Supervisor:
         prev = self._th_prev
         if prev is None or th.seq != prev[0]:
             if prev is not None and math.isfinite(th.value) and math.isfinite(prev[1]):
-                frames = max(th.seq - prev[0], 1)
-                span = max(frames * th.period, th.t_sample - prev[2])
+                frames, span = self._span(th, prev[0], prev[2])
                 step = abs(th.value - prev[1])
                 if step > self.max_sway_rate * span + 1e-5:
                     self._implausible = self._implausible or (

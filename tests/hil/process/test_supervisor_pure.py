@@ -98,12 +98,23 @@ def test_sway_valid_and_limit():
 def test_a_late_sync_sample_is_judged_by_the_time_that_passed():
     """On SYNC the next sample comes when the SYNC does: 2.5 mm in one frame is 2.5 m/s if it came
     1 ms later (a spoof), but only 1 m/s if the controller's SYNC came 2.5 ms late."""
+    def on_sync(r):
+        for smp in (r.crank_angle, r.sway_angle):
+            smp.sync_driven = True
+        return r
+
     late = sup()
-    assert late.check(reading(x=0.5, seq=0, t=0.0), 0.0, True) is None
-    assert late.check(reading(x=0.5025, seq=1, t=0.0025), 0.0025, True) is None
+    assert late.check(on_sync(reading(x=0.5, seq=0, t=0.0)), 0.0, True) is None
+    assert late.check(on_sync(reading(x=0.5025, seq=1, t=0.0025)), 0.0025, True) is None
     fast = sup()
-    assert fast.check(reading(x=0.5, seq=0, t=0.0), 0.0, True) is None
-    assert fast.check(reading(x=0.5025, seq=1, t=0.001), 0.001, True).startswith("ENCODER jump of 2.5 mm in 1 frame(s) / 1.0 ms")
+    assert fast.check(on_sync(reading(x=0.5, seq=0, t=0.0)), 0.0, True) is None
+    assert fast.check(on_sync(reading(x=0.5025, seq=1, t=0.001)), 0.001, True).startswith(
+        "ENCODER jump of 2.5 mm in 1 frame(s) / 1.0 ms")
+    # on its own clock, the next sample number is one period later however late it arrives
+    own = sup()
+    assert own.check(reading(x=0.5, seq=0, t=0.0), 0.0, True) is None
+    assert own.check(reading(x=0.5025, seq=1, t=0.0025), 0.0025, True).startswith(
+        "ENCODER jump of 2.5 mm in 1 frame(s) / 1.0 ms")
 
 
 def test_on_sync_silence_counts_from_the_first_unanswered_sync():
@@ -148,3 +159,46 @@ def test_answers_on_sync_are_judged_by_the_syncs_they_answer_not_by_when_they_we
     r2 = reading(x=0.502, seq=1, t=0.00034)
     r2.crank_angle.t_sample = r2.sway_angle.t_sample = 0.0056
     assert s.check(r2, 0.00034, True) is None
+
+
+def test_a_counter_stepped_by_a_spoofer_buys_no_travel():
+    """Issue 18.8: a spoofed sample 20 mm on with its counter stepped by 100, arriving 1 ms after the
+    last one. The counter would allow 100 ms of travel (200 mm at max_trolley_speed); the arrivals
+    show 1 ms, plus at most the sensor timeout (5 ms) on the way: 12 mm."""
+    s = sup()
+    assert s.check(reading(x=0.5, seq=10, t=0.010), 0.010, True) is None
+    why = s.check(reading(x=0.52, seq=110, t=0.011), 0.011, True)
+    assert why is not None and why.startswith("ENCODER jump of 20.0 mm in 100 frame(s) / 6.0 ms"), why
+
+
+def test_frames_really_lost_allow_the_travel_of_the_time_they_took():
+    """99 frames lost on the bus: the next one comes 100 ms later, the trolley 40 mm on at 0.4 m/s."""
+    s = sup()
+    for k in range(20):
+        assert s.check(reading(x=0.5 + 0.0004 * k, seq=k, t=k * 1e-3), k * 1e-3, True) is None
+    assert s.check(reading(x=0.5 + 0.0004 * 119, seq=119, t=0.119), 0.119, True) is None
+
+
+def quantised(x: float, rad_per_count: float = 5e-5) -> float:
+    """The trolley position an encoder of that resolution reports (the slack is sized for 5e-5 rad)."""
+    return LK.position(round(q_at(x) / rad_per_count) * rad_per_count)
+
+
+@pytest.mark.parametrize("accel", [5.0, 35.0])
+def test_no_false_stop_on_a_chattering_trolley_read_in_bursts(accel):
+    """A healthy trolley: speed reversing every 20 ms at +-accel, on a quantising encoder, read in
+    bursts of 10 frames at once (a controller that woke late), on SYNC and on the sensor's own
+    clock. Nothing may stop it."""
+    for sync_driven in (False, True):
+        s = sup()
+        x, v, a = 0.6, 0.3, accel
+        for k in range(2000):
+            if k % 20 == 0:
+                a = -a
+            v += a * 1e-3
+            x += v * 1e-3
+            t_read = (k // 10 + 1) * 0.010            # read 10 at a time
+            r = reading(x=quantised(x), seq=k, t=t_read)
+            r.crank_angle.t_sample = r.sway_angle.t_sample = (k * 1e-3 if sync_driven else t_read)
+            r.crank_angle.sync_driven = r.sway_angle.sync_driven = sync_driven
+            assert s.check(r, t_read, True, late=0.010) is None, (k, sync_driven)
