@@ -6,7 +6,6 @@ Controllers are pure: no I/O, no clocks. `step()` runs in the control cycle.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from controller.config import ControllerConfig
@@ -26,7 +25,6 @@ class ControlOutput:
     trolley_position: float      # x [m]
     trolley_velocity: float      # x_dot estimate [m/s]
     sway_angle: float            # theta [rad]
-    sway_rate: float             # theta_dot estimate [rad/s]
     position_error: float        # e_x = x - x_cmd [m]
     sway_error: float            # e_theta = theta - theta_cmd [rad]
     sliding: float               # s_x, eq. (23) (0 for case 3)
@@ -52,13 +50,10 @@ class ControllerBase:
         self._x_prev = 0.0
         self._q_prev = 0.0
         self._th_prev = 0.0
-        self._th_rate = 0.0
         self.last_current = 0.0
-        self._dt = None
-        self._rate_alpha = 0.0
 
     def _estimate(self, m: Measurement, dt: float):
-        """Crank angle, J, x, x_dot, crank rate, theta, theta_dot from the measurements."""
+        """Crank angle, J, x, x_dot, crank rate, theta from the measurements."""
         q = m.crank_angle
         x, jac = self.linkage.position_and_jacobian(q)
         th = m.sway_angle
@@ -68,12 +63,8 @@ class ControllerBase:
         # Plain backward differences: one encoder count per period is the paper's chattering source (notes 10).
         xd = (x - self._x_prev) / dt
         qd = (q - self._q_prev) / dt
-        if dt != self._dt:
-            self._dt = dt
-            self._rate_alpha = 1.0 - math.exp(-2.0 * math.pi * self.cfg.sway_rate_cutoff_hz * dt)
-        self._th_rate += self._rate_alpha * ((th - self._th_prev) / dt - self._th_rate)
         self._x_prev, self._q_prev, self._th_prev = x, q, th
-        return q, jac, x, xd, qd, th, self._th_rate
+        return q, jac, x, xd, qd, th
 
     def current_for(self, accel_ref: float, jac: float, t_dis_hat: float) -> tuple[float, bool]:
         """Eq. (16)-(22): theta_ref'' = x_ref'' / J; I = (M~ theta_ref'' + T^) / (G_r K_t~), saturated."""

@@ -113,10 +113,9 @@ class ControllerConfig:
     sta: SuperTwistingGains = SuperTwistingGains()
     adob: AdaptiveDobGains = AdaptiveDobGains()
     current_limit: float = 30.0           # saturation of the current command [A]
-    sway_rate_cutoff_hz: float = 50.0     # low-pass of the differentiated sway angle [Hz]
 
     def __post_init__(self) -> None:
-        _positive(self, "current_limit", "sway_rate_cutoff_hz")
+        _positive(self, "current_limit")
         require(self.current_limit <= 32.767, "current_limit", self.current_limit,
                 "must be <= 32.767 A (int16 mA in DRIVE_CMD)")
 

@@ -23,11 +23,11 @@ class PdLyapunovAntiSway(ControllerBase):
 
     def _law(self, m: Measurement, ref: Reference, dt: float) -> ControlOutput:
         g = self.cfg.pd
-        q, jac, x, xd, qd, th, thd = self._estimate(m, dt)
+        q, jac, x, xd, qd, th = self._estimate(m, dt)
         e = x - ref.position
         ed = xd - ref.velocity
         eth = th - ref.sway
         v_as = g.k_theta * (math.sin(th) - math.sin(ref.sway))  # anti-sway trolley velocity
         acc = ref.acceleration - g.k_p * e - g.k_d * (ed - v_as)
         i, sat = self.current_for(acc, jac, 0.0)
-        return ControlOutput(i, x, xd, th, thd, e, eth, 0.0, acc, 0.0, sat)
+        return ControlOutput(i, x, xd, th, e, eth, 0.0, acc, 0.0, sat)

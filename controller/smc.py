@@ -37,21 +37,21 @@ class AntiSwaySMC(ControllerBase):
     def _surface(self, m: Measurement, ref: Reference, dt: float):
         """The estimates, the errors and the sliding function s_x of eq. (23)."""
         g = self.cfg.smc
-        q, jac, x, xd, qd, th, thd = self._estimate(m, dt)
+        q, jac, x, xd, qd, th = self._estimate(m, dt)
         e = x - ref.position
         ed = xd - ref.velocity
         eth = th - ref.sway
         self.integral += e * dt
         s = g.c_x * e + ed + g.k_i * self.integral - g.c_theta * eth            # (23)
-        return jac, x, xd, qd, th, thd, e, eth, s
+        return jac, x, xd, qd, th, e, eth, s
 
     def _law(self, m: Measurement, ref: Reference, dt: float) -> ControlOutput:
         g = self.cfg.smc
-        jac, x, xd, qd, th, thd, e, eth, s = self._surface(m, ref, dt)
+        jac, x, xd, qd, th, e, eth, s = self._surface(m, ref, dt)
         acc = ref.acceleration - self.eta * s / (abs(s) + g.delta) - g.k_x * s  # (27), (28)
         if self.lpf is not None:
             acc = self.lpf.step(acc, s, dt)                                     # (33)
         t_hat = self.dob.update(self.last_current, qd, dt) if self.dob is not None else 0.0  # (32)
         i, sat = self.current_for(acc, jac, t_hat)                             # (16)-(22)
         self._adapt(acc / jac, t_hat, dt)
-        return ControlOutput(i, x, xd, th, thd, e, eth, s, acc, t_hat, sat)
+        return ControlOutput(i, x, xd, th, e, eth, s, acc, t_hat, sat)

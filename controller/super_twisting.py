@@ -32,10 +32,10 @@ class SuperTwistingSMC(AntiSwaySMC):
 
     def _law(self, m: Measurement, ref: Reference, dt: float) -> ControlOutput:
         g, st = self.cfg.smc, self.cfg.sta
-        jac, x, xd, qd, th, thd, e, eth, s = self._surface(m, ref, dt)            # (23)
+        jac, x, xd, qd, th, e, eth, s = self._surface(m, ref, dt)            # (23)
         sgn = math.copysign(1.0, s) if s else 0.0
         acc = ref.acceleration - st.k1 * math.sqrt(abs(s)) * sgn + self.v - g.k_x * s
         self.v -= st.k2 * sgn * dt                                                 # v' = -k2 sgn(s)
         t_hat = self.dob.update(self.last_current, qd, dt)                        # (32)
         i, sat = self.current_for(acc, jac, t_hat)                                # (16)-(22)
-        return ControlOutput(i, x, xd, th, thd, e, eth, s, acc, t_hat, sat)
+        return ControlOutput(i, x, xd, th, e, eth, s, acc, t_hat, sat)

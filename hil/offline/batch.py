@@ -202,8 +202,6 @@ class _Controller:
         self.inertia = np.full(ns, n.inertia)
         self.first = True
         self.x_prev = self.q_prev = self.th_prev = None
-        self.th_rate = np.zeros(ns)
-        self.rate_alpha = None
         self.last_current = np.zeros(ns)
         self.integral = np.zeros(ns)
         self.y = np.zeros(ns)                 # LPF state (eq. 33)
@@ -223,9 +221,6 @@ class _Controller:
             self.x_prev, self.q_prev, self.th_prev = x, q, th
         xd = (x - self.x_prev) / dt
         qd = (q - self.q_prev) / dt
-        if self.rate_alpha is None:
-            self.rate_alpha = 1.0 - math.exp(-2.0 * math.pi * cfg.sway_rate_cutoff_hz * dt)
-        self.th_rate = self.th_rate + self.rate_alpha * ((th - self.th_prev) / dt - self.th_rate)
         self.x_prev, self.q_prev, self.th_prev = x, q, th
         e = x - ref.position
         ed = xd - ref.velocity
