@@ -41,7 +41,12 @@ def swinging_rig():
 def answer_syncs(rig: RigProcess, delay_s: float, n: int = 20, period: float = 0.001) -> list[tuple[float, float]]:
     """SYNCs every `period` on the bus's clock, each processed `delay_s` after it came: the plant's
     (time, sway angle) at each answer."""
-    t0_mono, t0_wall = rig._t_plant, time.time()
+    while True:                                          # one instant on both clocks
+        a, t0_wall, b = time.monotonic(), time.time(), time.monotonic()
+        if b - a < 50e-6:
+            break
+    t0_mono = (a + b) / 2
+    rig.t_enable = rig._t_plant = t0_mono
     out = []
     for k in range(1, n + 1):
         sync = can.Message(arbitration_id=rig.sync_id, data=b"", is_extended_id=False,
@@ -73,3 +78,21 @@ def test_a_sync_with_no_or_an_implausible_timestamp_is_taken_when_it_is_read(swi
     for ts in (0.0, float("nan"), time.time() + 5.0, time.time() - 5.0):
         msg = can.Message(arbitration_id=rig.sync_id, data=b"", is_extended_id=False, timestamp=ts)
         assert rig._came_at(msg, t) == t, ts
+
+
+def test_a_rig_nobody_enabled_keeps_its_plant_at_rest_in_real_time():
+    """Protocol v1 in real time, 0.3 s with no DRIVE_CMD at all: the load hangs at its initial 2 deg
+    and the trolley where it started; scenario time has not begun (it counts from the first ENABLE)."""
+    exp = load_config(Path(__file__).with_name("no_realtime.toml"),
+                      {"rig": {"initial_sway": math.radians(2.0)}}).rig_process()
+    assert not exp.device.sync.enabled
+    bus = _Quiet()
+    rig = RigProcess(exp, RigRunConfig(duration=0.3), bus)
+    x0 = rig.plant.trolley_position
+    try:
+        summary = rig.run()
+    finally:
+        bus.shutdown()
+    assert summary["encoder_frames"] >= 100      # its loop ran, sending ENCODER frames at 1 kHz
+    assert rig.steps == 0 and rig.plant.state.t == 0.0
+    assert rig.plant.state.theta == math.radians(2.0) and rig.plant.trolley_position == x0
