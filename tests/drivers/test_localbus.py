@@ -95,20 +95,23 @@ def test_junk_is_counted_and_skipped_never_raised(root):
         bad_id = bytearray(pack(msg(5)))
         bad_id[5:9] = (0x900).to_bytes(4, "little")          # an 11-bit frame with id 0x900
         intruder.send(bytes(bad_id))
+        intruder.send(b"XL" + pack(msg(6))[2:])                # a whole frame but for its magic
         a.send(msg(0x42))
         got = drain(b)
         assert [m.arbitration_id for m in got] == [0x42]
-        assert b.rx_malformed == 4
+        assert b.rx_malformed == 5
     finally:
         intruder.close()
         a.shutdown()
         b.shutdown()
 
 
-def test_a_folder_other_users_could_write_is_refused(root):
+@pytest.mark.parametrize("mode", [0o777, 0o770, 0o750, 0o705])
+def test_a_folder_other_users_could_write_is_refused(root, mode):
+    """Group bits count as much as the others': a group member on a lab PC is another user."""
     os.makedirs(root, mode=0o700)
-    os.chmod(root, 0o777)
-    with pytest.raises(can.CanInitializationError, match="mode 0777"):
+    os.chmod(root, mode)
+    with pytest.raises(can.CanInitializationError, match=f"mode {mode:04o}"):
         LocalBus("ch")
     os.chmod(root, 0o700)
     if os.getuid() == 0:

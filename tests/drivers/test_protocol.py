@@ -181,3 +181,16 @@ def test_the_dbc_states_cycle_times_and_describes_counter_and_crc():
         assert m.cycle_time in (1, 100), m.name
         sigs = {s.name: s for s in m.signals}
         assert "Rolling counter" in sigs["counter"].comment and "CRC-8/SAE-J1850" in sigs["crc"].comment
+
+
+@pytest.mark.parametrize("byte, value", [(3, 0x01), (3, 0x80), (2, 0x08)])
+def test_a_drive_cmd_with_a_reserved_bit_set_is_rejected_even_with_a_good_crc(byte, value):
+    """Bytes 2 (flags: bits 3-7 reserved) and 3 (reserved) must be zero: a frame that sets them was
+    built for another protocol version or by someone else, and its CRC alone does not make it ours."""
+    can_id, data = Codec().encode_drive_cmd(1.0, 1, 7)
+    bad = bytearray(data)
+    bad[byte] |= value
+    bad[7] = frame_crc(can_id, bytes(bad[:7]))
+    rx = Codec()
+    assert isinstance(rx.decode(can_id, bytes(bad)), Rejection)
+    assert rx.stats.rejected[Reason.OUT_OF_RANGE.value] == 1

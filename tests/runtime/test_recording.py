@@ -221,3 +221,29 @@ def test_recording_format_is_validated_naming_the_setting(tmp_path):
             load_config(p)
     p.write_text('[recording]\nbus_log = "bus.blf"\n')
     assert load_config(p).recording.bus_log == "bus.blf"
+
+
+def test_a_bus_log_frame_dropped_for_a_full_ring_stops_the_run(tmp_path):
+    """Nothing fits in the ring (capacity 0): the first frame is dropped, and the run must learn of
+    it from the monitor within its period, not only from bus.log's summary at the end."""
+    proc = FakeProc(10)
+    log = BusLog(tmp_path / "bus.log", capacity=0)
+    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, 10, period=0.01).start(proc, log)
+    log.offer(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
+    end = time.monotonic() + 5.0
+    while proc.recording_error is None and time.monotonic() < end:
+        time.sleep(0.01)
+    s.close()
+    log.close()
+    assert proc.recording_error is not None and "1 frame(s) dropped" in proc.recording_error, proc.recording_error
+
+
+def test_the_csvs_are_complete_only_when_every_cycle_has_its_row(tmp_path):
+    """The loop counted more cycles than the writer could cover (its buffer holds 10 rows): 10 rows
+    on disk, no write error, and still not complete."""
+    proc = FakeProc(10)
+    s = CsvStream(tmp_path, COLUMNS, TIMING_COLUMNS, 10, period=0.01).start(proc)
+    proc.cycles = 12
+    st = s.close()
+    assert st["rows"] == 10 and st["error"] is None
+    assert st["complete"] is False

@@ -87,3 +87,83 @@ def test_after_a_disable_at_speed_the_drive_ramps_down_and_the_brake_holds_again
             energy.append(0.5 * m * l * l * thd * thd + m * g * l * (1 - math.cos(th)))
         assert max(energy) <= energy[0] * (1 + 1e-6) + 1e-12
         assert max(abs(th) for _, th, *_ in traj) < math.radians(exp.safety.sway_limit_deg)
+
+
+def moving(scenario="nominal", current=15.0, seconds=0.5, cfg=None):
+    """A plant and drive moving mid-travel after `seconds` at `current`."""
+    exp = load_config(None, {"scenario": scenario})
+    plant, d = CranePlant(exp.rig, exp.disturbances), DriveModel(cfg or DriveConfig(), 0.1, 1.5)
+    d.on_command(0.0, 0, 0, 0.0)
+    d.on_command(current, ENABLE, 1, 0.0)
+    run(plant, d, seconds)
+    return plant, d
+
+
+def test_the_quick_stop_ramp_brakes_the_crank_on_its_time_constant_and_then_the_brake_holds():
+    """i = -quick_stop_gain * q_dot: with the crank-axis inertia J_c, the crank rate decays as
+    exp(-t / tau), tau = J_c / (quick_stop_gain K_t N) (~50 ms), so the brake engages on the rate
+    (q_dot0 / brake_rate = e^(t / tau)), long before the time bound, and the trolley stops within about
+    v0 tau, not the v0 * quick_stop_time_s it would coast."""
+    plant, d = moving()
+    v0, x0 = plant.trolley_velocity, plant.trolley_position
+    assert 0.1 < v0 and 0.3 < x0 < 1.2
+    d.on_command(0.0, QUICK_STOP, 2, 1.0)
+    traj = run(plant, d, 0.5)
+    k_brake = next(k for k, (_, _, _, b, _) in enumerate(traj) if b)
+    t_brake = (k_brake + 1) * 0.001
+    assert t_brake < 0.7 * d.cfg.quick_stop_time_s, t_brake
+    assert all(i <= 0.0 for *_, i in traj[:k_brake]), "the ramp pushes the way the trolley moves"
+    stop = traj[k_brake][0] - x0
+    assert 0 < stop < 0.4 * v0 * d.cfg.quick_stop_time_s, (stop, v0)
+
+
+def test_the_brake_engages_at_the_time_bound_when_the_ramp_cannot_stop_the_crank():
+    """A crank the ramp does not slow (held at 1 rad/s, as against a load that drives it): the brake
+    must still engage quick_stop_time_s after leaving ENABLED."""
+    d = drive()
+    d.on_command(0.0, 0, 0, 0.0)
+    d.on_command(5.0, ENABLE, 1, 0.0)
+    d.output(0.8, False, 1.0, 0.001)
+    d.on_command(0.0, QUICK_STOP, 2, 0.001)
+    k = 0
+    while not d.brake and k < 2000:
+        d.output(0.8, False, 1.0, 0.001)
+        k += 1
+    assert d.brake, "the brake never engaged"
+    assert abs(k * 0.001 - d.cfg.quick_stop_time_s) <= 0.0015, k
+
+
+def test_a_stop_that_still_carries_enable_does_not_arm_the_next_enable():
+    """QUICK_STOP | ENABLE stops the drive; the ENABLE that follows is no edge (the previous command
+    carried ENABLE too), so the drive stays disabled until a command without ENABLE."""
+    d = drive()
+    d.on_command(0.0, 0, 0, 0.0)
+    d.on_command(5.0, ENABLE, 1, 0.001)
+    assert d.state == RigState.ENABLED
+    d.on_command(0.0, QUICK_STOP | ENABLE, 2, 0.002)
+    assert d.state == RigState.DISABLED
+    d.on_command(5.0, ENABLE, 3, 0.003)
+    assert d.state == RigState.DISABLED
+    d.on_command(0.0, 0, 4, 0.004)
+    d.on_command(5.0, ENABLE, 5, 0.005)
+    assert d.state == RigState.ENABLED
+
+
+def test_the_current_is_clamped_to_the_drive_limit_both_ways():
+    d = drive()
+    d.on_command(0.0, 0, 0, 0.0)
+    for cmd, expect in ((50.0, 30.0), (-50.0, -30.0), (-12.5, -12.5)):
+        d.on_command(cmd, ENABLE, 1, 0.0)
+        assert d.output(0.8, False) == expect
+        assert d.current_limited == (abs(cmd) > 30.0)
+
+
+def test_an_enabled_drive_at_an_end_stop_faults_and_latches():
+    d = drive()
+    d.on_command(0.0, 0, 0, 0.0)
+    d.on_command(5.0, ENABLE, 1, 0.0)
+    assert d.output(1.5, True) == 0.0
+    assert d.state == RigState.FAULT and d.fault_code == FaultCode.TRAVEL_END_STOP
+    d.on_command(0.0, 0, 2, 0.001)
+    d.on_command(5.0, ENABLE, 3, 0.002)
+    assert d.state == RigState.FAULT, "an end-stop fault cleared without FAULT_RESET"

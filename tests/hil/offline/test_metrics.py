@@ -70,6 +70,17 @@ def test_settling_time_is_the_last_exit_from_the_band_after_arrival():
     assert math.isnan(metrics(th_deg=np.full_like(T, 0.01)).sway_settling_time)   # never left the band
 
 
+def test_a_settling_exit_below_the_band_counts_as_much_as_one_above_it():
+    th = np.where(T < 9.5, -0.2, 0.01)              # after arrival the last exit is on the negative side
+    assert metrics(th_deg=th).sway_settling_time == pytest.approx(9.5 - DT, abs=1e-9)
+
+
+def test_a_constant_current_has_no_chattering():
+    """20 A held from the start: nothing above the cut-off, so current_hf_rms is 0 (a low-pass that
+    started from 0 A would count its own 20 A step response as chattering)."""
+    assert metrics(i=np.full_like(T, 20.0)).current_hf_rms == pytest.approx(0.0, abs=1e-9)
+
+
 def test_saturation_share_counts_cycles_at_the_limit():
     i = np.where((T >= 5.0) & (T < 8.0), -30.0, 10.0)
     n = np.count_nonzero(T >= T0)

@@ -145,6 +145,15 @@ def test_rig_fault_names_its_code():
     stops(proc, rig, r"FAULT \(COUNTER_CONFLICT\)")
 
 
+def test_a_rig_status_fault_alone_stops_the_run():
+    """RIG_STATUS says FAULT while the last ENCODER frame still shows the drive enabled (the status
+    came first): the run stops on the status, it does not wait for the encoder to agree."""
+    proc, rig = make()
+    rig.status(RigState.FAULT, 4)
+    rig.cycle()
+    stops(proc, rig, r"FAULT \(COUNTER_CONFLICT\)")
+
+
 def test_sway_limit():
     proc, rig = make(deg0=19.95)
     check(proc, rig)

@@ -76,6 +76,23 @@ def test_plausibility_uses_the_sample_numbers():
     assert s.check(reading(x=0.530, seq=12, t=0.012), 0.012, True) == why      # latched
 
 
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+@pytest.mark.parametrize("frames, mm, stops", [
+    (3, 5.8, False),     # 3 periods at 2 m/s: 6.0 mm (+0.15 mm quantisation slack) may pass
+    (3, 6.5, True),      # beyond it: one period more of allowance would let it through
+    (1, 2.0, False),
+    (1, 2.4, True),
+])
+def test_the_jump_allowed_is_max_speed_times_the_periods_that_passed_either_way(direction, frames, mm, stops):
+    s = sup()
+    assert s.check(reading(x=0.8, seq=10, t=0.010), 0.010, True) is None
+    t = 0.010 + frames * 1e-3
+    why = s.check(reading(x=0.8 + direction * mm * 1e-3, seq=10 + frames, t=t), t, True)
+    assert (why is not None) == stops, why
+    if stops:
+        assert why.startswith(f"ENCODER jump of {mm:.1f} mm in {frames} frame(s) / {frames:.1f} ms"), why
+
+
 def test_sway_jump():
     s = sup()
     assert s.check(reading(deg=1.0, seq=0), 0.0, True) is None
