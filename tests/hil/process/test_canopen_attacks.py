@@ -1,5 +1,5 @@
-"""Attacks on the CANopen path from another node on the bus (issue 18.1): frames only the master
-may send (NMT, SDO requests to its drive, SYNC) stop the run with the frame named, the drive ends
+"""Attacks on the CANopen path from another node on the bus (issue 18.1, 18.2): frames only the master
+may send (NMT, SDO requests to its drive, SYNC, RPDO1) stop the run with the frame named, the drive ends
 disabled, and the frame is in bus.log. Lockstep, so the same test runs in the VM lane too."""
 import time
 
@@ -18,6 +18,8 @@ from tests.hil.process.test_lab_rig import lab
     (0x601, bytes.fromhex("2375600000e09304"), "an SDO request to CiA 402 drive node 1 from another node on the bus: "
                                                "601#2375600000E09304"),              # 0x6075 = 300 A
     (0x080, b"", "a second SYNC producer from another node on the bus: 080#"),
+    # a second master's RPDO1 (operation enabled, +32767 per mille: nothing this controller sends)
+    (0x201, bytes.fromhex("0f00ff7f"), "a second master on RPDO1 0x201"),
 ])
 def test_a_frame_only_the_master_may_send_stops_the_run_and_is_recorded(start_process, bus_args, tmp_path, cid, data,
                                                                       words):
