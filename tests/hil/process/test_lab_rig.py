@@ -101,10 +101,10 @@ def test_realtime_case5_through_cia402_and_dbc(start_process, bus_args, tmp_path
     assert res["complete"], res["result"]
     off = run_offline(load_config(cfg), 5).metrics
     m = res["metrics"]
-    # 8 mm: in real time on a host that misses 4 % of 1 ms wake-ups, this path overshoots 3.4-6.4 mm
-    # more than offline (protocol v1: within 0.5 mm on the same host). Not the drive applying a
-    # target at the next SYNC: offline, one or two periods of dead time add 0.3-0.7 mm. Open
-    # (issue 17): the tolerance fails a broken loop, not the gap.
+    # 8 mm: on a host that misses 4 % of 1 ms wake-ups, runs with wake-up p99 5.7-8 ms overshot
+    # 3.4-6.4 mm more than offline; at p99 0.5-1.5 ms, within 0.45 mm (protocol v1: within 0.5 mm
+    # either way). Not the drive applying a target at the next SYNC: offline, one or two periods of
+    # dead time add 0.3-0.7 mm (docs/performance.md). The tolerance fails a broken loop, not the host.
     assert abs(m["max_overshoot"] - off.max_overshoot) < 0.008
     assert abs(m["steady_state_error"] - off.steady_state_error) < 0.002
     assert abs(m["sway_peak_to_peak"] - off.sway_peak_to_peak) < 0.05
