@@ -3,10 +3,8 @@ Every file is restored afterwards. Prints a markdown table.
 
     ../shared/tools/netns-run .venv/bin/python benchmarks/mutants_cia402.py
 """
-import pathlib
-import subprocess
+from mutants import run
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEV, PROFILE, DBC = "drivers/cia402/device.py", "drivers/cia402/profile.py", "drivers/dbc_sensor.py"
 TESTS = ["tests/drivers", "tests/virtual_rig/test_cia402_node.py", "tests/hil/process/test_supervisor_pure.py"]
 MUTANTS = [
@@ -41,22 +39,7 @@ MUTANTS = [
 
 
 def main() -> int:
-    print("| bug | the test that fails |\n|---|---|")
-    missed = 0
-    for name, f, old, new in MUTANTS:
-        p = ROOT / f
-        src = p.read_text()
-        assert src.count(old) == 1, (name, src.count(old))
-        p.write_text(src.replace(old, new))
-        try:
-            r = subprocess.run([str(ROOT / ".venv/bin/pytest"), "-q", "-x", "-p", "no:cacheprovider", *TESTS],
-                               cwd=ROOT, capture_output=True, text=True, timeout=600)
-        finally:
-            p.write_text(src)
-        failed = [ln.split(" - ")[0].replace("FAILED ", "") for ln in r.stdout.splitlines() if ln.startswith("FAILED")]
-        missed += not failed
-        print(f"| {name} | {failed[0] if failed else 'NOT CAUGHT'} |", flush=True)
-    return 1 if missed else 0
+    return run([(*m, TESTS) for m in MUTANTS], timeout_s=600)
 
 
 if __name__ == "__main__":

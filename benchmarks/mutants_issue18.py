@@ -4,10 +4,8 @@ Prints a markdown table; exit 1 if a mutant survives.
 
     ../shared/tools/netns-run .venv/bin/python benchmarks/mutants_issue18.py
 """
-import pathlib
-import subprocess
+from mutants import run
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 SUP, V1DEV, CODEC = "hil/process/supervisor.py", "drivers/protocol_v1/device.py", "drivers/protocol_v1/codec.py"
 LB, DRIVE, RIG = "drivers/localbus.py", "virtual_rig/drive.py", "virtual_rig/process.py"
 REC, WRITER, TEL, MET = "runtime/recording.py", "runtime/recording_writer.py", "runtime/telemetry.py", "hil/offline/metrics.py"
@@ -60,22 +58,7 @@ MUTANTS = [
 
 
 def main() -> int:
-    print("| bug | the test that fails |\n|---|---|")
-    missed = 0
-    for name, f, old, new, tests in MUTANTS:
-        p = ROOT / f
-        src = p.read_text()
-        assert src.count(old) == 1, (name, src.count(old))
-        p.write_text(src.replace(old, new))
-        try:
-            r = subprocess.run([str(ROOT / ".venv/bin/pytest"), "-q", "-x", "-p", "no:cacheprovider", *tests],
-                               cwd=ROOT, capture_output=True, text=True, timeout=900)
-        finally:
-            p.write_text(src)
-        failed = [ln.split(" - ")[0].replace("FAILED ", "") for ln in r.stdout.splitlines() if ln.startswith("FAILED")]
-        missed += not failed
-        print(f"| {name} | {failed[0] if failed else 'NOT CAUGHT'} |", flush=True)
-    return 1 if missed else 0
+    return run(MUTANTS)
 
 
 if __name__ == "__main__":

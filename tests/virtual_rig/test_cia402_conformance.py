@@ -567,20 +567,14 @@ def test_pdo_mapping(rig):
 
     # the new mappings through canopen's PdoMap: TPDO1 = statusword + velocity actual value (6 bytes),
     # RPDO1 = target torque, then controlword (the order reversed against the default)
-    tp.read()
-    tp.clear()
-    tp.add_variable(0x6041)
-    tp.add_variable(0x606C)
-    tp.trans_type = 1
-    tp.enabled = True
-    tp.save()
-    rp.read()
-    rp.clear()
-    rp.add_variable(0x6071)
-    rp.add_variable(0x6040)
-    rp.trans_type = 1
-    rp.enabled = True
-    rp.save()
+    for pdo, objs in ((tp, (0x6041, 0x606C)), (rp, (0x6071, 0x6040))):
+        pdo.read()
+        pdo.clear()
+        for idx in objs:
+            pdo.add_variable(idx)
+        pdo.trans_type = 1
+        pdo.enabled = True
+        pdo.save()
     assert [rig.read(0x1A00, s) for s in range(3)] == [2, 0x60410010, 0x606C0020]
     assert rig.read(0x1800, 1) == COB_TPDO1
     assert [rig.read(0x1600, s) for s in range(3)] == [2, 0x60710010, 0x60400010]
