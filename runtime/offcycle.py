@@ -66,9 +66,8 @@ class BoundedWorker:
         return self._thread
 
     def _run(self) -> None:
-        from runtime.realtime import HelperBudget, background_thread
-        background_thread()
-        budget = self.budget = HelperBudget()
+        from runtime.realtime import background_thread
+        budget = self.budget = background_thread()
         while not self._closing.is_set():
             budget.check()
             items = self._take_all()

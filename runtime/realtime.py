@@ -120,12 +120,18 @@ def restore_realtime(rt: RealtimeSetup) -> None:
     gc.unfreeze()
 
 
-def background_thread() -> None:
-    """Call at the start of a helper thread: it inherits the loop's SCHED_FIFO, and must not compete."""
+def _normal_scheduler() -> None:
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
         pass
+
+
+def background_thread() -> "HelperBudget":
+    """Call at the start of a helper thread: it inherits the loop's SCHED_FIFO, and must not compete.
+    Returns the budget the thread then checks at each of its wake-ups (`promote_helpers`)."""
+    _normal_scheduler()
+    return HelperBudget()
 
 
 HELPER_CPU_SHARE = 0.25   # a helper using more of a CPU than this over HELPER_WINDOW_S leaves SCHED_FIFO
@@ -178,7 +184,7 @@ class HelperBudget:
         used = (self._cpu() - self._c0) / (now - self._t0)
         self._t0, self._c0 = now, self._cpu()
         if used > self.share and os.sched_getscheduler(0) == os.SCHED_FIFO:
-            background_thread()
+            _normal_scheduler()
             self.dropped = (f"{threading.current_thread().name} used {used:.0%} of a CPU over {self.window_s:g} s: "
                             f"back to the normal scheduler")
 

@@ -228,9 +228,8 @@ class CsvStream:
         return self._thread
 
     def _run(self) -> None:
-        from runtime.realtime import HelperBudget, background_thread
-        background_thread()
-        budget = self.budget = HelperBudget()
+        from runtime.realtime import background_thread
+        budget = self.budget = background_thread()
         while not self._done.wait(self.period):
             budget.check()
             self._check()

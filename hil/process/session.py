@@ -27,7 +27,7 @@ from controller.errors import ConfigError
 from drivers.device import open_devices
 from hil.config import ExperimentConfig, to_dict, to_toml
 from hil.process.control import ControlProcess, ControlRunConfig
-from runtime.realtime import HelperBudget, apply_realtime, background_thread, promote_helpers, restore_realtime
+from runtime.realtime import apply_realtime, background_thread, promote_helpers, restore_realtime
 from hil.process.control import TIMING_COLUMNS
 from runtime.recording import BusLog, CsvStream, TappedBus
 from hil.offline.simulate import metrics_of
@@ -123,8 +123,7 @@ class Progress(threading.Thread):
                 f"jitter(max)={jit:6.1f} us  overruns={p.overruns}")
 
     def run(self) -> None:
-        background_thread()
-        budget = self.budget = HelperBudget()
+        budget = self.budget = background_thread()
         while not self.done.wait(self.period):
             budget.check()
             text = self.line()
