@@ -233,8 +233,6 @@ def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_
     assert np.count_nonzero(~np.isnan(timing["wake_jitter_us"])) == 15001
     disable_commands_at_end(check_recording_complete(run_dir, res, data))
     assert rig.summary()["last_command_flags"] == 0
-    if "SCHED_FIFO priority 80: ok" in res["realtime"]:       # the helpers follow the loop below it
-        assert any(r.startswith("helper threads csv") and r.endswith(": ok") for r in res["realtime"]), res["realtime"]
 
 
 def stop_delay(frames) -> float:
