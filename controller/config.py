@@ -81,18 +81,30 @@ class PdGains:
 class SuperTwistingGains:
     """Case 6: super-twisting (second-order) sliding mode on the paper's surface; docs/controllers.md."""
 
-    k1: float = 8.0     # sqrt term gain [m^0.5/s^1.5]
-    k2: float = 60.0    # integral-of-sign gain [m/s^3]
+    # L: the bound on the rate of what the DOB leaves in s's dynamics, s' = u + phi, |phi'| <= L;
+    # measured on `paper` with exact sensors, |phi'| (10 Hz) has p95 15 and p99 35 m/s^3 (steps such as
+    # the drag's onset or a breakaway have no bound; the DOB takes them within 1 / g_m)
+    perturbation_rate: float = 28.0   # L [m/s^3]
 
     def __post_init__(self) -> None:
-        _positive(self, "k1", "k2")
+        _positive(self, "perturbation_rate")
+
+    @property
+    def k1(self) -> float:
+        """sqrt-term gain [m^0.5/s^1.5] = 1.5 sqrt(L) (Levant 1993; Moreno & Osorio 2012)."""
+        return 1.5 * math.sqrt(self.perturbation_rate)
+
+    @property
+    def k2(self) -> float:
+        """integral-of-sign gain [m/s^3] = 1.1 L."""
+        return 1.1 * self.perturbation_rate
 
 
 @dataclass(frozen=True)
 class AdaptiveDobGains:
     """Case 7: the DOB's nominal inertia adapted on line; docs/controllers.md."""
 
-    gamma: float = 10.0              # adaptation gain [1/(N m s)]: M^' = gamma r theta_ref''
+    gamma: float = 30.0              # adaptation gain [1/(N m s)]: M^' = gamma r phi (controller/adaptive_dob.py)
     sigma: float = 0.05              # leakage towards the nominal inertia [1/s] (sigma-modification)
     slow_cutoff_hz: float = 0.2      # what the DOB estimate keeps below this is the slow drag, not inertia [Hz]
     min_ratio: float = 0.4           # projection: M^ within [min_ratio, max_ratio] x M~

@@ -31,8 +31,9 @@ class AntiSwaySMC(ControllerBase):
         if self.lpf:
             self.lpf.reset()
 
-    def _adapt(self, crank_accel_ref: float, t_hat: float, dt: float) -> None:
-        """After each period's command: nothing here (case 7 adapts its inertia)."""
+    def _adapt(self, crank_rate: float, t_hat: float, dt: float) -> None:
+        """After each period's command, with the crank rate [rad/s] the DOB saw: nothing here (case 7
+        adapts its inertia)."""
 
     def _surface(self, m: Measurement, ref: Reference, dt: float):
         """The estimates, the errors and the sliding function s_x of eq. (23)."""
@@ -53,5 +54,5 @@ class AntiSwaySMC(ControllerBase):
             acc = self.lpf.step(acc, s, dt)                                     # (33)
         t_hat = self.dob.update(self.last_current, qd, dt) if self.dob is not None else 0.0  # (32)
         i, sat = self.current_for(acc, jac, t_hat)                             # (16)-(22)
-        self._adapt(acc / jac, t_hat, dt)
+        self._adapt(qd, t_hat, dt)
         return ControlOutput(i, x, xd, th, e, eth, s, acc, t_hat, sat)

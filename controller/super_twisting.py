@@ -10,7 +10,10 @@ the control rate as cases 1, 2 and 4 do, and it needs no low-pass (case 5's eq. 
 Convergence to s = s' = 0 in finite time holds for a perturbation of s's dynamics whose derivative
 is bounded by L, with k1 = 1.5 sqrt(L), k2 = 1.1 L a classical choice (Levant 1993, Int. J. Control
 58(6); Moreno & Osorio 2012, IEEE TAC 57(4), strict Lyapunov function). The DOB (eq. 32) takes the
-bulk of the disturbance, so L is the residual's rate and the gains stay small. Gains: `[controller.sta]`.
+bulk of the disturbance, so L is the residual's rate and the gains stay small. While the current is
+saturated the integral v is held when its update would push further into the limit (conditional
+integration), so it does not wind up behind a disturbance the drive cannot overcome. Gains:
+`[controller.sta]`.
 """
 from __future__ import annotations
 
@@ -35,7 +38,10 @@ class SuperTwistingSMC(AntiSwaySMC):
         jac, x, xd, qd, th, e, eth, s = self._surface(m, ref, dt)            # (23)
         sgn = math.copysign(1.0, s) if s else 0.0
         acc = ref.acceleration - st.k1 * math.sqrt(abs(s)) * sgn + self.v - g.k_x * s
-        self.v -= st.k2 * sgn * dt                                                 # v' = -k2 sgn(s)
         t_hat = self.dob.update(self.last_current, qd, dt)                        # (32)
         i, sat = self.current_for(acc, jac, t_hat)                                # (16)-(22)
+        # v' = -k2 sgn(s), conditionally integrated (anti-windup): held while the current is at its
+        # limit and the integration would push it further there (the current rises with acc)
+        if not (sat and -sgn * i > 0.0):
+            self.v -= st.k2 * sgn * dt
         return ControlOutput(i, x, xd, th, e, eth, s, acc, t_hat, sat)

@@ -53,9 +53,11 @@ class Cia402Config:
     # The drive-side watchdog: the controller produces a heartbeat from its control loop; the drive
     # consumes it (0x1016) and reacts as 0x6007 says when it stops (the controller process died).
     master_node_id: int = 127          # the controller's heartbeat COB-ID is 0x700 + this
-    master_heartbeat_ms: int = 50      # the controller's heartbeat period
-    consumer_heartbeat_ms: int = 90    # the drive's consumer heartbeat time (0x1016 sub 1): < 2 periods, so the
-                                       # drive stops within two periods of the controller's death
+    master_heartbeat_ms: int = 65      # the controller's heartbeat period
+    consumer_heartbeat_ms: int = 125   # the drive's consumer heartbeat time (0x1016 sub 1): < 2 periods, so the
+                                       # drive stops within two periods of the controller's death; 60 ms more
+                                       # than a period, so a loop a busy host holds up (this kernel's fair server:
+                                       # up to 50 ms a second) does not stop a healthy run (50/90 did, in CI)
     abort_connection_option: int = 3   # 0x6007 where the drive has it: 1 fault, 2 disable voltage, 3 quick stop
     drive_has_own_watchdog: bool = False  # true only if the drive is known to stop by itself without the
                                           # controller (no 0x1016): the run then enables without one

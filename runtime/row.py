@@ -21,6 +21,22 @@ UNITS = {
 }
 assert tuple(UNITS) == COLUMNS
 
+# The per-cycle timing row (timing.csv, MCAP /crane/timing); NaN where not measured. The five phases
+# add up to compute_us (docs/performance.md's budget table).
+TIMING_UNITS = {
+    "cycle": ("-", "control cycle number"),
+    "wake_jitter_us": ("us", "wake-up lateness of the cycle"),
+    "compute_us": ("us", "cycle compute time, wake-up to the end of the cycle"),
+    "latency_us": ("us", "command -> answer latency"),
+    "poll_us": ("us", "phase 1: drain the bus, route each frame to its device"),
+    "check_us": ("us", "phase 2: the Reading of all devices and the safety supervisor"),
+    "controller_us": ("us", "phase 3: the reference and controller.step()"),
+    "command_us": ("us", "phase 4: encode and send the drive command"),
+    "observe_us": ("us", "phase 5: the recorded row to the recording and telemetry"),
+}
+TIMING_COLUMNS = tuple(TIMING_UNITS)
+PHASES = TIMING_COLUMNS[4:]
+
 
 def row_schema() -> dict:
     """The JSON Schema of one telemetry/MCAP row message: `cycle`, the columns with their units, `saturated`."""

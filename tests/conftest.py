@@ -1,9 +1,15 @@
 """Fixtures that start real processes on real buses, and always clean them up.
 
 Buses: `crane_local` (the default host-local bus, a channel of its own per test) everywhere;
-SocketCAN `vcan0` wherever it exists (inside scripts/vcan-vm); otherwise those tests skip with the
-reason. `udp_multicast` only where a test is about it (its exposure, its junk datagrams).
-Set HIL_REQUIRE_VCAN=1 to turn such a skip into a failure (the CI's VM lane does).
+SocketCAN `vcan0` for the tests marked `vcan`, wherever it exists (inside scripts/vcan-vm);
+otherwise those skip with the reason. `udp_multicast` only where a test is about it (its exposure,
+its junk datagrams). Set HIL_REQUIRE_VCAN=1 to turn such a skip into a failure (the CI's VM lane does).
+
+Why only the marked tests on vcan0: under the VM's software emulation a process takes ~30 s to start
+and a lockstep step ~40 ms, so the whole suite there took 50-65 min. The marked ones prove what
+depends on SocketCAN (the codec, lockstep bit-identity on both device paths, real time, a dead peer,
+a lost heartbeat, the watchdog and quick stop, an attack, the bring-up scan); every test runs on
+`crane_local` in the host lane. The others' socketcan variants are deselected, not skipped.
 """
 from __future__ import annotations
 
@@ -30,6 +36,17 @@ def _local_channel() -> tuple[list[str], BusConfig]:
 
 def pytest_configure(config):
     config._hil_bus_counts = {}
+    config.addinivalue_line("markers", "vcan: also run on SocketCAN vcan0 (the CI's VM lane); see tests/conftest.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    keep, drop = [], []
+    for item in items:
+        on_vcan = "[socketcan" in item.nodeid
+        (drop if on_vcan and item.get_closest_marker("vcan") is None else keep).append(item)
+    if drop:
+        config.hook.pytest_deselected(items=drop)
+        items[:] = keep
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):

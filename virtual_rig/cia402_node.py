@@ -337,8 +337,9 @@ class Cia402Node(RigNode):
         elif 0x700 < cid < 0x780 and len(data) == 1:
             hb = self._u(p402.CONSUMER_HEARTBEAT, 1) if self._has(p402.CONSUMER_HEARTBEAT) else 0
             if hb and (hb >> 16) & 0x7F == cid - 0x700 and data[0] & 0x7F != 0x00:
-                self._consumer_t = self._clock(now)
-                self.t_master_heartbeat = now
+                came = self.rig.arrival(msg, now)              # a busy rig must not make it late
+                self._consumer_t = self._clock(came)
+                self.t_master_heartbeat = came
 
     def _rpdo(self, data: bytes, now: float) -> None:
         entries, _, st = self._mapping(p402.RPDO1_MAP)

@@ -110,6 +110,7 @@ class DriveModel:
         self.current_limited = False
         self.travel_limit = False
         self.last_cmd_time: float | None = None
+        self.watchdog_gap_ms: float | None = None   # when the watchdog tripped: ms since the last command
         self.echo = 0
         self.ever_enabled = False
         self.armed = False           # the last valid DRIVE_CMD had no ENABLE: the next ENABLE may enable
@@ -191,6 +192,7 @@ class DriveModel:
     def check_watchdog(self, now: float) -> None:
         if self.watchdog_on and self.state == RigState.ENABLED and self.last_cmd_time is not None \
                 and (now - self.last_cmd_time) * 1000.0 > self.cfg.watchdog_ms:
+            self.watchdog_gap_ms = round((now - self.last_cmd_time) * 1000.0, 2)   # how long none came
             self.fault(FaultCode.WATCHDOG)
 
     def output(self, trolley_position: float, at_stop: bool, crank_rate: float = 0.0, dt: float = 0.0) -> float:

@@ -40,6 +40,11 @@ class RigNode:
     def periodic(self, now: float) -> None:
         """Status and heartbeat on their own timers."""
 
+    def advanced(self, t: float, psd_sample) -> None:
+        """Real time with SYNC: the plant and the camera have been advanced to monotonic time `t`;
+        `psd_sample`: the camera's sample that became available meanwhile, else None (a sensor on
+        its own clock sends it)."""
+
     def status_if_changed(self) -> None:
         pass
 
@@ -166,13 +171,24 @@ class DbcPsdNode(RigNode):
     def handshake(self) -> None:
         self.publish(self.rig.camera.latest, False)
 
+    def advanced(self, t, psd_sample) -> None:
+        # one frame per camera sample once the plant runs (the rig advances it one period at a time
+        # after a stall, so a rig that fell behind sends the samples late, in order, each with its own
+        # period's motion, as a real camera's queued frames arrive); at rest before the first ENABLE,
+        # the latest sample on the wall clock
+        if not self.own_clock:
+            return
+        if self.rig.t_enable is not None:
+            if psd_sample is not None:
+                self._send(psd_sample)
+        elif t >= self._next_frame and self.rig.camera.latest is not None:
+            self._next_frame += self.period
+            if self._next_frame < t:
+                self._next_frame = t + self.period         # after a stall: on, without a burst
+            self._send(self.rig.camera.latest)
+
     def periodic(self, now) -> None:
         m = self.map
-        if self.own_clock and now >= self._next_frame and self.rig.camera.latest is not None:
-            self._next_frame += self.period
-            if self._next_frame < now:
-                self._next_frame = now + self.period         # after a stall: on, without a burst
-            self._send(self.rig.camera.latest)
         if m.mux is None or now < self._next_diag:
             return
         self._next_diag = now + 0.1

@@ -33,16 +33,24 @@ dynamics (6)-(11). Integrator: classical RK4 with a fixed sub-step `physics_dt`;
 disturbances are held constant over one sub-step.
 
 Rail friction F_trolley, `friction_model`:
-  * "smooth": -d_vx x_dot - F_c tanh(x_dot / v_eps): viscous plus smoothed Coulomb, no stick.
+  * "smooth": -d_vx x_dot - F_k(|x_dot|) tanh(x_dot / v_eps): viscous plus smoothed Coulomb (with
+    F_s > F_c the Stribeck peak below), no stick: under any force it creeps (docs/scenarios.md).
   * "stick_slip" (Karnopp's stick/slip switch with a Stribeck curve): a mode in the state.
     Stuck: x_dot = 0 exactly, and the rail holds whatever force F_hold keeps the trolley still
     (the drive, the drag torque, the swinging load's reaction) while |F_hold| <= F_s; the load
     swings about the held trolley (the braked equations). Slipping: -d_vx x_dot - sgn F_k(|x_dot|),
-    F_k(v) = F_c + (F_s - F_c) exp(-(v / v_s)^2), the direction sgn held over a sub-step (like the
-    disturbances). A sub-step that ends with the velocity at or through zero ends stuck (x_dot := 0,
-    the error is at most one sub-step's deceleration) if |F_hold| <= F_s there; otherwise the trolley
-    reverses and slips on. So there is no creep under a force below F_s, no stiff zero-velocity band
-    and no numerical chattering at rest.
+    F_k(v) = F_c + (F_s - F_c) exp(-(v / v_s)^2), sgn the direction of motion. Both switches are
+    events located inside the sub-step (regula falsi on its length, each trial one RK4 step): the
+    stop, where x_dot reaches zero (then stuck if |F_hold| <= F_s there, else it reverses), and the
+    breakaway, where |F_hold| reaches F_s. So the friction never pushes past zero velocity, the rail
+    never holds more than F_s, there is no creep under a force below F_s, no chattering at rest, and
+    the motion and the energy balance converge at RK4's order (tests/virtual_rig/test_plant.py).
+
+Impacts (the brake, an end stop, the rail stopping the trolley) are impulses on the crank alone:
+they keep the load's generalised momentum m12 q_dot + m22 theta_dot, so theta_dot gains
+(m12 / m22) q_dot, and take 1/2 (m11 - m12^2 / m22) q_dot^2 of kinetic energy (`impact_loss`).
+With `audit`, the work of the non-conservative forces (Q_q q_dot + Q_theta theta_dot) is integrated
+by the same RK4 stages (`work`): energy() - energy at reset = work - impact_loss, to RK4's accuracy.
 """
 from __future__ import annotations
 
@@ -150,13 +158,16 @@ class PlantState:
     wind: float = 0.0       # current wind force on the load [N]
     at_stop: bool = False   # the trolley is against an end stop
     stuck: bool = True      # "stick_slip": the rail holds the trolley still (mode of the friction model)
+    work: float = 0.0       # work of the non-conservative forces since reset [J] (with `audit`; module docstring)
+    impact_loss: float = 0.0  # kinetic energy taken by end-stop, brake and rail-stop impacts [J]
 
 
 class CranePlant:
     """Pure plant: `reset()`, then `step(current, dt)`; no clocks, no I/O."""
 
-    def __init__(self, params: RigParams, disturbances: DisturbanceConfig | None = None):
+    def __init__(self, params: RigParams, disturbances: DisturbanceConfig | None = None, audit: bool = False):
         self.p = params
+        self.audit = audit  # integrate the forces' work alongside the state (state.work): energy balance
         self.d = disturbances or DisturbanceConfig()
         self.linkage = params.linkage
         self.q_min = self.linkage.crank_angle(params.travel_min)
@@ -219,22 +230,14 @@ class CranePlant:
     def _accel(self, q, qd, th, thd, current, t_dis, f_wind, sgn=0.0):
         """(q_ddot, theta_ddot) from the Euler-Lagrange equations (module docstring); `sgn` (+-1) is the
         slipping direction of the stick-slip rail, held over the sub-step (unused by the smooth model)."""
-        l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self._k
+        l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, _, _, _, csw, mg = self._k
         c, s = math.cos(q), math.sin(q)
         r2 = l2sq - l1sq * c * c
         r = math.sqrt(r2)
         J = l1 * c + l1sq * s * c / r                                      # eq. 13 (corrected)
         Jq = -l1 * s + l1sq * ((c * c - s * s) / r - l1sq * s * s * c * c / (r2 * r))
         cth, sth = math.cos(th), math.sin(th)
-        xd = J * qd
-        if self._stick_slip:
-            v = xd / self.p.stribeck_velocity
-            f_trolley = -dvx * xd - sgn * (fc + (self.p.static_friction - fc) * math.exp(-v * v))   # Stribeck
-        else:
-            if self._stribeck:
-                v = xd / self.p.stribeck_velocity
-                fc = fc + self._stribeck * math.exp(-v * v)                # static peak at rest
-            f_trolley = -dvx * xd - fc * math.tanh(xd / veps)
+        f_trolley = self._rail_friction(J * qd, sgn)
         q_force = N * (kt * current - t_dis) - nnd * qd + J * (f_trolley + f_wind)
         m11 = jeq + mt * J * J
         m12 = m * l * cth * J
@@ -243,6 +246,18 @@ class CranePlant:
         rhs2 = l * cth * f_wind - csw * thd - m * l * cth * Jq * qd * qd - mg * l * sth
         det = m11 * m22 - m12 * m12
         return (rhs1 * m22 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det
+
+    def _rail_friction(self, xd: float, sgn: float) -> float:
+        """F_trolley [N] at trolley speed xd [m/s] (module docstring): viscous and Coulomb friction, with
+        the Stribeck peak on the stick-slip rail (slipping direction `sgn`), tanh-smoothed otherwise."""
+        dvx, fc = self._k[10], self._k[11]
+        if self._stick_slip:
+            v = xd / self.p.stribeck_velocity
+            return -dvx * xd - sgn * (fc + (self.p.static_friction - fc) * math.exp(-v * v))
+        if self._stribeck:
+            v = xd / self.p.stribeck_velocity
+            fc = fc + self._stribeck * math.exp(-v * v)                    # static peak at rest
+        return -dvx * xd - fc * math.tanh(xd / self._k[12])
 
     def hold_force(self, q, th, thd, current, t_dis, f_wind) -> float:
         """The rail force [N] that keeps the trolley at rest (q_dot = q_ddot = 0): from the q
@@ -260,57 +275,162 @@ class CranePlant:
         m, l, csw, mg = self._k[3], self._k[4], self._k[13], self._k[14]
         return 0.0, (l * math.cos(th) * f_wind - csw * thd - mg * l * math.sin(th)) / (m * l * l)
 
+    def _power(self, q, qd, th, thd, current, t_dis, f_wind, sgn, held):
+        """Power [W] of the non-conservative generalised forces, Q_q q_dot + Q_theta theta_dot
+        (module docstring); with the crank held its constraint force does no work."""
+        l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, _, _, _, csw, mg = self._k
+        p_theta = (l * math.cos(th) * f_wind - csw * thd) * thd
+        if held:
+            return p_theta
+        c, s = math.cos(q), math.sin(q)
+        J = l1 * c + l1sq * s * c / math.sqrt(l2sq - l1sq * c * c)
+        xd = J * qd
+        return p_theta + (N * (kt * current - t_dis) - nnd * qd) * qd + (self._rail_friction(xd, sgn) + f_wind) * xd
+
+    def _rk4(self, acc, y, h, current, td, fw, sgn=0.0, held=False):
+        """One classical RK4 step of length h from y = (q, q_dot, theta, theta_dot) with the inputs
+        (current, t_dis, f_wind, sgn) held; returns the new y and, when audited, the work [J] of the
+        non-conservative forces over the step (the same RK4 stages on dW/dt = power)."""
+        q, qd, th, thd = y
+        h2 = 0.5 * h
+        a1, b1 = acc(q, qd, th, thd, current, td, fw, sgn)
+        q2, qd2, th2, thd2 = q + h2 * qd, qd + h2 * a1, th + h2 * thd, thd + h2 * b1
+        a2, b2 = acc(q2, qd2, th2, thd2, current, td, fw, sgn)
+        q3, qd3, th3, thd3 = q + h2 * qd2, qd + h2 * a2, th + h2 * thd2, thd + h2 * b2
+        a3, b3 = acc(q3, qd3, th3, thd3, current, td, fw, sgn)
+        q4, qd4, th4, thd4 = q + h * qd3, qd + h * a3, th + h * thd3, thd + h * b3
+        a4, b4 = acc(q4, qd4, th4, thd4, current, td, fw, sgn)
+        out = (q + h * (qd + h * (a1 + a2 + a3) / 6.0), qd + h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0,
+               th + h * (thd + h * (b1 + b2 + b3) / 6.0), thd + h * (b1 + 2.0 * b2 + 2.0 * b3 + b4) / 6.0)
+        if not self.audit:
+            return out, 0.0
+        pw = self._power
+        w = h / 6.0 * (pw(q, qd, th, thd, current, td, fw, sgn, held) + 2.0 * pw(q2, qd2, th2, thd2, current, td, fw, sgn, held)
+                       + 2.0 * pw(q3, qd3, th3, thd3, current, td, fw, sgn, held)
+                       + pw(q4, qd4, th4, thd4, current, td, fw, sgn, held))
+        return out, w
+
+    def _halt(self, y):
+        """y with the crank stopped by an impulse on it alone (brake, end stop, the rail sticking):
+        the load's generalised momentum m12 q_dot + m22 theta_dot is kept, so theta_dot gains
+        (m12 / m22) q_dot; returns the new y and the kinetic energy the impact took,
+        1/2 (m11 - m12^2 / m22) q_dot^2 [J]."""
+        q, qd, th, thd = y
+        if qd == 0.0:
+            return y, 0.0
+        l1, l1sq, l2sq, m, l, N, mt, jeq = self._k[:8]
+        c, s = math.cos(q), math.sin(q)
+        J = l1 * c + l1sq * s * c / math.sqrt(l2sq - l1sq * c * c)
+        m11, m12, m22 = jeq + mt * J * J, m * l * math.cos(th) * J, m * l * l
+        return (q, 0.0, th, thd + m12 / m22 * qd), 0.5 * (m11 - m12 * m12 / m22) * qd * qd
+
+    def _locate(self, g, advance, y, h):
+        """The first point in [0, h] where the event function g (of the state) reaches >= 0, given
+        g(y) < 0 <= g(advance(y, h)): Illinois regula falsi on the step length, each trial one RK4
+        step from y. Returns (tau, the state there, its work) with g >= 0 there, tau to ~1e-12 h."""
+        a, ga = 0.0, g(y)
+        b = h
+        yb, wb = advance(y, h)
+        gb = g(yb)
+        side = 0
+        for _ in range(60):
+            if b - a <= 1e-12 * h:
+                break
+            c = b - gb * (b - a) / (gb - ga)
+            if not a < c < b:
+                c = 0.5 * (a + b)
+            yc, wc = advance(y, c)
+            gc = g(yc)
+            if gc >= 0.0:
+                b, yb, wb, gb = c, yc, wc, gc
+                if side == 1:
+                    ga *= 0.5
+                side = 1
+            else:
+                a, ga = c, gc
+                if side == -1:
+                    gb *= 0.5
+                side = -1
+        return b, yb, wb
+
+    def _rail_substep(self, y, h, stuck, current, td, fw):
+        """One sub-step on the stick-slip rail, split at its events: a stop (the trolley's velocity
+        reaching zero while it slips) and a breakaway (|F_hold| reaching F_s while it is stuck), each
+        located inside the sub-step (`_locate`), so the friction direction never outlives the motion
+        and the rail never holds more than F_s. Returns (y, stuck, work, impact loss)."""
+        f_s, hold, rk4 = self.p.static_friction, self.hold_force, self._rk4
+        braked, free = self._accel_braked, self._accel
+        work = lost = 0.0
+        left = h
+        for _ in range(8):                      # at most a few mode changes in one sub-step
+            if stuck:
+                y1, w1 = rk4(braked, y, left, current, td, fw, 0.0, True)
+                if abs(hold(y1[0], y1[2], y1[3], current, td, fw)) <= f_s:
+                    return y1, True, work + w1, lost
+
+                def g(yy):
+                    return abs(hold(yy[0], yy[2], yy[3], current, td, fw)) - f_s
+                if g(y) < 0.0:
+                    tau, y, w1 = self._locate(g, lambda y0, dt: rk4(braked, y0, dt, current, td, fw, 0.0, True), y, left)
+                else:
+                    tau, w1 = 0.0, 0.0
+                work, left, stuck = work + w1, left - tau, False
+                if left <= 0.0:
+                    return y, stuck, work, lost
+            qd = y[1]
+            if qd != 0.0:
+                sgn = 1.0 if qd > 0 else -1.0
+            else:
+                sgn = -1.0 if hold(y[0], y[2], y[3], current, td, fw) > 0 else 1.0
+            y1, w1 = rk4(free, y, left, current, td, fw, sgn)
+            if y1[1] * sgn > 0.0:
+                return y1, False, work + w1, lost
+            if qd * sgn > 0.0:
+                tau, y, w1 = self._locate(lambda yy: -yy[1] * sgn,
+                                          lambda y0, dt: rk4(free, y0, dt, current, td, fw, sgn), y, left)
+            else:                               # broke away at rest and came back to rest in the same sub-step
+                tau, y = left, y1
+            y, dl = self._halt(y)                # the residual velocity of the located stop, ~1e-12 of a step's
+            work, lost, left = work + w1, lost + dl, left - tau
+            stuck = abs(hold(y[0], y[2], y[3], current, td, fw)) <= f_s
+            if left <= 0.0:
+                return y, stuck, work, lost
+        y1, w1 = rk4(braked if stuck else free, y, left, current, td, fw, 0.0 if stuck else sgn, stuck)
+        return y1, stuck, work + w1, lost
+
     def step(self, current: float, dt: float, brake: bool = False) -> PlantState:
         """Advance by dt [s] with the motor current held at `current` [A] (zero-order hold); with
         `brake` the crank is held still and the current has no effect."""
         s = self.state
         n = max(1, int(math.ceil(dt / self.p.physics_dt - 1e-9)))
         h = dt / n
+        y = (s.q, s.q_dot, s.theta, s.theta_dot)
+        t, stuck, work, lost = s.t, s.stuck, s.work, s.impact_loss
         if brake:
-            s.q_dot = 0.0
-        q, qd, th, thd, t = s.q, s.q_dot, s.theta, s.theta_dot, s.t
+            y, dl = self._halt(y)
+            lost += dl
         hit_stop = False
-        stick_slip, stuck, f_s, sgn = self._stick_slip, s.stuck, self.p.static_friction, 0.0
         for _ in range(n):
             td = self._torque_dis_at(t)
             fw = self._wind_at(t, h)
             if brake:
-                acc = self._accel_braked
-            elif not stick_slip:
-                acc = self._accel
+                y, w = self._rk4(self._accel_braked, y, h, current, td, fw, 0.0, True)
+            elif not self._stick_slip:
+                y, w = self._rk4(self._accel, y, h, current, td, fw)
             else:
-                if stuck or qd == 0.0:
-                    f_hold = self.hold_force(q, th, thd, current, td, fw)
-                    stuck = abs(f_hold) <= f_s
-                    sgn = -1.0 if f_hold > 0 else 1.0          # it would move against the force that holds it
-                else:
-                    sgn = 1.0 if qd > 0 else -1.0
-                if stuck:
-                    qd = 0.0
-                    acc = self._accel_braked
-                else:
-                    acc = self._accel
-            a1, b1 = acc(q, qd, th, thd, current, td, fw, sgn)
-            h2 = 0.5 * h
-            a2, b2 = acc(q + h2 * qd, qd + h2 * a1, th + h2 * thd, thd + h2 * b1, current, td, fw, sgn)
-            a3, b3 = acc(q + h2 * (qd + h2 * a1), qd + h2 * a2, th + h2 * (thd + h2 * b1), thd + h2 * b2,
-                         current, td, fw, sgn)
-            a4, b4 = acc(q + h * (qd + h2 * a2), qd + h * a3, th + h * (thd + h2 * b2), thd + h * b3,
-                         current, td, fw, sgn)
-            q += h * (qd + h * (a1 + a2 + a3) / 6.0)
-            qd += h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
-            th += h * (thd + h * (b1 + b2 + b3) / 6.0)
-            thd += h * (b1 + 2.0 * b2 + 2.0 * b3 + b4) / 6.0
+                y, stuck, w, dl = self._rail_substep(y, h, stuck, current, td, fw)
+                lost += dl
+            work += w
             t += h
-            if stick_slip and not brake and not stuck and qd * sgn <= 0.0 and \
-                    abs(self.hold_force(q, th, thd, current, td, fw)) <= f_s:
-                qd, stuck = 0.0, True                  # came to rest within the sub-step, and the rail holds it
+            q = y[0]
             if q < self.q_min or q > self.q_max:   # inelastic end stop
                 q = min(max(q, self.q_min), self.q_max)
-                if (q == self.q_min and qd < 0) or (q == self.q_max and qd > 0):
-                    qd = 0.0
+                y = (q,) + y[1:]
+                if (q == self.q_min and y[1] < 0) or (q == self.q_max and y[1] > 0):
+                    y, dl = self._halt(y)
+                    lost += dl
                 hit_stop = True
             s.wind = fw
         s.at_stop = hit_stop                       # any sub-step of this step touched an end stop
-        s.q, s.q_dot, s.theta, s.theta_dot, s.t, s.stuck = q, qd, th, thd, t, stuck
+        (s.q, s.q_dot, s.theta, s.theta_dot), s.t, s.stuck, s.work, s.impact_loss = y, t, stuck, work, lost
         return s

@@ -87,6 +87,8 @@ class RigProcess:
         self._rt = None                     # the real-time set-up, while the run has one
         self.telemetry = None               # runtime.telemetry.Telemetry, set by serve()
         self.nodes = make_nodes(self)       # what [device] names: the rig emulates it
+        # real time with SYNC, after a stall: the plant's step [s], so each camera sample gets its own
+        self._period = min(1.0 / self.exp.encoder.rate_hz, 1.0 / self.exp.psd.rate_hz)
         self._route = {i: n for n in self.nodes for i in n.rx_ids}
         self._drive_state_seen = (self.drive.state, self.drive.fault_code)   # events on changes only
         self._t_plant: float | None = None  # sync mode, real time: wall time the plant has been advanced to
@@ -313,13 +315,13 @@ class RigProcess:
         """Real time: one received frame; a SYNC advances the plant to the time it came (the bus's
         timestamp), applies the pending command and samples at once."""
         if self._on_frame(msg, t) == "sync":
-            self._advance_to(self._came_at(msg, t))     # the nodes' own clocks stay on t: never backwards
+            self._advance_to(self.arrival(msg, t))     # the nodes' own clocks stay on t: never backwards
             for n in self.nodes:
                 n.on_sync(t)
             self._status_if_changed()
             self._publish(self.camera.latest, True)
 
-    def _came_at(self, msg: can.Message, t: float) -> float:
+    def arrival(self, msg: can.Message, t: float) -> float:
         """When the frame came, on the monotonic clock: its bus timestamp (the kernel's, on SocketCAN,
         udp_multicast and crane_local) rather than when this process got to it. A rig held up for
         10 ms that then answers the SYNCs queued meanwhile samples the plant at each SYNC, as a drive
@@ -334,13 +336,28 @@ class RigProcess:
     def _advance_to(self, t: float) -> None:
         """Sync mode: integrate the plant up to wall time `t` (at rest before the first ENABLE) and
         let the camera sample on its own clock."""
-        dt = t - self._t_plant
+        t0 = self._t_plant
+        dt = t - t0
         if dt <= 0:
             return
         self._t_plant = t
-        if self.t_enable is not None:
-            self._step_plant(min(dt, 0.05))            # a stalled rig does not leap: at most 50 ms at once
-        self.camera.update(t - self.t_enable if self.t_enable is not None else 0.0, self.plant.state.theta)
+        if self.t_enable is None:
+            self.camera.update(0.0, self.plant.state.theta)
+            self._advanced(t, None)
+            return
+        # In pieces of at most one encoder period, each sampled: a sensor on its own clock has sent a
+        # frame every period meanwhile, whatever held this process up, and its frames must show the
+        # load's motion one period at a time (one frame carrying 50 ms of motion is a false
+        # plausibility stop, seen under load). A stalled rig does not leap: at most 50 ms at once.
+        total = min(dt, 0.05)
+        n = max(1, math.ceil(total / self._period - 1e-6))
+        for j in range(1, n + 1):
+            self._step_plant(total / n)
+            self._advanced(t0 + dt * j / n, self.camera.update(self.plant.state.t, self.plant.state.theta))
+
+    def _advanced(self, t: float, psd_sample) -> None:
+        for node in self.nodes:
+            node.advanced(t, psd_sample)
 
     def summary(self, wall: float) -> dict:
         cost = sorted(self.step_cost_ns)
@@ -365,6 +382,7 @@ class RigProcess:
             "last_command_flags": self.last_flags,
             "realtime": self.realtime_report,
             "fault_code": FaultCode(self.drive.fault_code).name,
+            "watchdog_gap_ms": self.drive.watchdog_gap_ms,
             "devices": {type(n).__name__: n.stats() for n in self.nodes},
         }
         for n in self.nodes:                      # the drive node's frame counts at the top, as before

@@ -1,13 +1,13 @@
 """Named scenarios: the rig's true parameters and disturbances, as overrides of the defaults.
 
-`paper` is chosen so the five cases reproduce Section IV's qualitative findings
-(docs/scenarios.md gives the reasoning and the figures):
+`paper` is chosen so the five cases meet the conditions Section IV describes (docs/scenarios.md
+gives the reasoning, the figures and which findings hold):
   * the rig is heavier and more damped than the nominal model (m_x 3.5 vs 3.0 kg,
     d_vx 3.0 vs 2.5 kg/s), and its crank-axis inertia J_m N^2 + (m_x+m) J(q)^2
     varies with q while the nominal M~ is a constant;
-  * a rail that sticks: Stribeck friction, 6 N kinetic rising to 10 N at rest
-    (v_s = 30 mm/s, smoothed over v_eps = 2 mm/s), so a trolley short of authority
-    stalls with its load swinging (case 1);
+  * a rail that sticks: Karnopp stick-slip with a Stribeck curve, 6 N kinetic rising to
+    10 N at breakaway (v_s = 30 mm/s), so a trolley short of authority stalls with its
+    load swinging (case 1), and nothing creeps under a force below 10 N;
   * a drag torque of 0.85 N m on the motor shaft from t = 1 s (e.g. a dragging
     brake or cable carrier): about 21 A at the crank. That is more than case 1's
     switching term eta_x can supply (10.5-18.1 A along the travel) and less than
@@ -22,10 +22,10 @@ _PAPER = {
     "rig": {
         "trolley_mass": 3.5,
         "trolley_damping": 3.0,
+        "friction_model": "stick_slip",
         "coulomb_friction": 6.0,
         "static_friction": 10.0,
         "stribeck_velocity": 0.03,
-        "friction_velocity": 0.002,
     },
     "disturbances": {
         "actuator_torque": 0.85,

@@ -2,13 +2,14 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
 from controller.errors import ConfigError
 from drivers.bus import add_bus_options, bus_argv, bus_config_from_args, resolve
 from hil.commands.common import output_dir, output_file, rate_hz
-from hil.offline.bench import run_bench, stages, summary_table
+from hil.offline.bench import compare, compare_table, run_bench, stages, summary_table
 
 
 def add_subparser(sub) -> None:
@@ -17,10 +18,33 @@ def add_subparser(sub) -> None:
     p.add_argument("--seconds", type=float, default=60.0, help="length of each jitter run [s] (default 60)")
     p.add_argument("--rates", default="1000,2000", help="control rates [Hz], comma-separated (default 1000,2000)")
     p.add_argument("--json", default="runs/bench.json", help="where the figures are written (default runs/bench.json)")
+    p.add_argument("--compare", metavar="BASELINE.json",
+                   help="compare the figures with a stored bench (docs/bench-results.json: this machine's) and exit 4 "
+                        "if one is worse by more than --threshold")
+    p.add_argument("--threshold", type=float, default=1.5,
+                   help="with --compare: the factor a figure may be worse by (default 1.5; the host is noisy)")
+    p.add_argument("--from", dest="from_json", metavar="RESULT.json",
+                   help="with --compare: compare this recorded bench instead of running one")
     p.set_defaults(func=run)
 
 
+def _load(path: str, flag: str) -> dict:
+    try:
+        return json.loads(Path(path).read_text())
+    except OSError as e:
+        raise ConfigError(f"{flag} {path}: cannot read it ({e.strerror})") from None
+    except ValueError as e:
+        raise ConfigError(f"{flag} {path}: not a bench JSON ({e})") from None
+
+
 def run(args) -> int:
+    if args.from_json and not args.compare:
+        raise ConfigError("--from RESULT.json needs --compare BASELINE.json")
+    if not (math.isfinite(args.threshold) and args.threshold >= 1.0):
+        raise ConfigError(f"--threshold {args.threshold}: must be a factor >= 1")
+    baseline = _load(args.compare, "--compare") if args.compare else None
+    if args.from_json:
+        return _report(baseline, _load(args.from_json, "--from"), args.threshold)
     try:
         rates = [rate_hz(x) for x in args.rates.split(",")]
     except ValueError:
@@ -39,7 +63,13 @@ def run(args) -> int:
     path.write_text(json.dumps(res, indent=2))
     print(summary_table(res))
     print(f"all figures: {path}")
-    return 0
+    return _report(baseline, res, args.threshold) if baseline is not None else 0
+
+
+def _report(baseline: dict, res: dict, threshold: float) -> int:
+    rows = compare(baseline, res, threshold)
+    print(compare_table(rows, threshold, baseline))
+    return 4 if any(r.regressed for r in rows) else 0
 
 
 class Progress:

@@ -26,12 +26,9 @@ def add_subparser(sub) -> None:
 
 
 def print_findings(cfg, cases, results, data, with_robustness: bool) -> None:
-    from hil.offline.findings import CaseFigures, evaluate, findings_table, robustness
+    from hil.offline.findings import evaluate, findings_table, robustness
     from hil.offline.simulate import figures_of
-    tr = cfg.trajectory
-    figs = {c: CaseFigures.of(data[c], results[c], tr.t0, tr.t_travel, abs(tr.end_position - tr.start_position))
-            for c in cases}
-    found = evaluate(figs)
+    found = evaluate(figures_of(cfg, {c: (data[c], results[c]) for c in cases}))
     print(f"\nSection IV findings, scenario '{cfg.scenario}' (hil simulate --case all --findings):\n")
     print(findings_table(found))
     if with_robustness:

@@ -5,7 +5,7 @@ import sys
 from dataclasses import replace
 
 from hil.commands.common import add_config_options, case_list, config_from_args, count, output_dir, parse_cases
-from hil.offline.sweep import check_supported, distribution_table, run_sweep, write_outputs
+from hil.offline.sweep import counterfactual_table, distribution_table, run_sweep, write_outputs
 
 
 def add_subparser(sub) -> None:
@@ -13,6 +13,9 @@ def add_subparser(sub) -> None:
     p.add_argument("--case", default="5", help=f"{case_list()} or all (default 5)")
     p.add_argument("-n", type=count, help="number of scenarios (default [sweep] n, 1000)")
     p.add_argument("--seed", type=int, help="seed of the scenario draws (default [sweep] seed)")
+    p.add_argument("--counterfactuals", action="store_true",
+                   help="also rerun the same draws with one factor removed at a time (gust, drag, friction, camera) "
+                        "and print the failure rate of each: what the failures are due to")
     p.add_argument("--out", default="runs/sweep", help="folder for the CSV, the worst scenarios' TOML and plots")
     add_config_options(p)
     p.set_defaults(func=run)
@@ -24,7 +27,6 @@ def run(args) -> int:
     if args.n is not None or args.seed is not None:
         exp = replace(exp, sweep=replace(sw, n=args.n if args.n is not None else sw.n,
                                          seed=args.seed if args.seed is not None else sw.seed))
-    check_supported(exp)
     out = output_dir(args.out, "--out")
     for case in parse_cases(args.case):
         bar = _bar(f"case {case}")
@@ -33,6 +35,8 @@ def run(args) -> int:
         finally:
             bar.close()
         print(distribution_table(r, exp))
+        if args.counterfactuals:
+            print(counterfactual_table(exp, r))
         paths = write_outputs(out, r, exp)
         worst = [p for p in paths if p.name.startswith("worst_")]
         print(f"all runs: {paths[0]}; replay the worst: hil simulate --config {worst[0]} --case {case}"

@@ -7,9 +7,11 @@ proves it to 1e-9 on every case). What varies across scenarios is the rig's true
 disturbances, encoder resolution and the camera's latency and noise; the controller, its gains, the
 trajectory and the rates are shared (they are what a sweep evaluates).
 
-Supported (else ConfigError): protocol v1 measurements, the smooth friction model, wind none / step /
-gust, the camera at the control rate. The scalar code in controller/ and virtual_rig/ stays the
-reference (and what the real-time loop runs); this is its vectorised twin.
+Supported (else ConfigError): protocol v1 measurements, both friction models (a stick-slip
+sub-step with a stop or a breakaway in it is handed to that scenario's scalar CranePlant, which
+locates the event), wind none / step / gust, the camera at the control rate. The scalar code in
+controller/ and virtual_rig/ stays the reference (and what the real-time loop runs); this is its
+vectorised twin.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from controller.errors import ConfigError
 from controller.trajectory import Trajectory
 from drivers.device import rad_per_count
 from hil.offline.effects import draws, split
+from virtual_rig.plant import CranePlant
 
 
 # math's exp and tanh element by element: numpy's own differ from them in the last bit, and a bit
@@ -56,8 +59,6 @@ def _check(cfgs) -> None:
     for c in cfgs:
         if c.device.drive != "protocol_v1" or c.device.sway_sensor != "protocol_v1" or c.device.sync.enabled:
             raise ConfigError("the batch simulator models protocol v1 measurements only ([device] = protocol_v1)")
-        if c.rig.friction_model != "smooth":
-            raise ConfigError("the batch simulator supports rig.friction_model = 'smooth' only")
         if c.disturbances.wind not in ("none", "step", "gust"):
             raise ConfigError("the batch simulator supports wind = none, step or gust (not noise)")
         if c.psd.rate_hz != c.control_rate_hz:
@@ -65,12 +66,14 @@ def _check(cfgs) -> None:
         if (c.controller != c0.controller or c.trajectory != c0.trajectory or c.control_rate_hz != c0.control_rate_hz
                 or c.rig.physics_dt != c0.rig.physics_dt or (c.rig.l1, c.rig.l2) != (c0.rig.l1, c0.rig.l2)
                 or c.rig.gear_ratio != c0.rig.gear_ratio or c.rig.motor_inertia != c0.rig.motor_inertia
-                or c.encoder.gear_ratio != c0.encoder.gear_ratio):
-            raise ConfigError("a batch shares the controller, trajectory, rates, linkage, gear and motor inertia")
+                or c.encoder.gear_ratio != c0.encoder.gear_ratio or c.rig.friction_model != c0.rig.friction_model
+                or (c.rig.travel_min, c.rig.travel_max) != (c0.rig.travel_min, c0.rig.travel_max)):
+            raise ConfigError("a batch shares the controller, trajectory, rates, linkage, gear, motor inertia, "
+                              "friction model and end stops")
 
 
 class _Plant:
-    """virtual_rig/plant.py's CranePlant (smooth friction), vectorised across scenarios."""
+    """virtual_rig/plant.py's CranePlant, vectorised across scenarios (without the energy audit)."""
 
     def __init__(self, cfgs):
         r0 = cfgs[0].rig
@@ -84,10 +87,13 @@ class _Plant:
                   _arr(cfgs, lambda c: c.rig.torque_constant), n * n * _arr(cfgs, lambda c: c.rig.motor_damping),
                   _arr(cfgs, lambda c: c.rig.trolley_damping), _arr(cfgs, lambda c: c.rig.coulomb_friction),
                   _arr(cfgs, lambda c: c.rig.friction_velocity), _arr(cfgs, lambda c: c.rig.sway_damping), m * g)
-        self.stribeck = np.maximum(0.0, _arr(cfgs, lambda c: c.rig.static_friction)
-                                   - _arr(cfgs, lambda c: c.rig.coulomb_friction))
+        self.f_s = _arr(cfgs, lambda c: c.rig.static_friction)
+        self.stribeck = np.maximum(0.0, self.f_s - _arr(cfgs, lambda c: c.rig.coulomb_friction))
         self.v_s = _arr(cfgs, lambda c: c.rig.stribeck_velocity)
         self.any_stribeck = bool(np.any(self.stribeck > 0))
+        self.stick_slip = r0.friction_model == "stick_slip"
+        # the scalar plants that locate a stick-slip event inside a sub-step, scenario by scenario
+        self.scalar = [CranePlant(c.rig, c.disturbances) for c in cfgs] if self.stick_slip else []
         d = [c.disturbances for c in cfgs]
         self.t_dis, self.t_dis_start = _arr(d, lambda x: x.actuator_torque), _arr(d, lambda x: x.actuator_torque_start)
         self.wind_kind = np.array([{"none": 0, "step": 1, "gust": 2}[x.wind] for x in d])
@@ -99,6 +105,7 @@ class _Plant:
         self.qd = np.zeros(ns)
         self.th = _arr(cfgs, lambda c: c.rig.initial_sway)
         self.thd = np.zeros(ns)
+        self.stuck = np.ones(ns, dtype=bool)
         self.t = 0.0
 
     def _wind(self, t: float) -> np.ndarray:
@@ -107,7 +114,7 @@ class _Plant:
         w = np.where(self.wind_kind == 1, self.w_force, np.where(self.wind_kind == 2, gust, 0.0))
         return np.where((self.wind_kind == 0) | (t < self.w_start), 0.0, w)
 
-    def _accel(self, q, qd, th, thd, current, t_dis, f_wind):
+    def _accel(self, q, qd, th, thd, current, t_dis, f_wind, sgn):
         l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self.k
         c, s = np.cos(q), np.sin(q)
         r2 = l2sq - l1sq * c * c
@@ -116,10 +123,14 @@ class _Plant:
         Jq = -l1 * s + l1sq * ((c * c - s * s) / r - l1sq * s * s * c * c / (r2 * r))
         cth, sth = np.cos(th), np.sin(th)
         xd = J * qd
-        if self.any_stribeck:
+        if self.stick_slip:
             v = xd / self.v_s
-            fc = fc + self.stribeck * _exp(-v * v)
-        f_trolley = -dvx * xd - fc * _tanh(xd / veps)
+            f_trolley = -dvx * xd - sgn * (fc + (self.f_s - fc) * _exp(-v * v))   # Stribeck
+        else:
+            if self.any_stribeck:
+                v = xd / self.v_s
+                fc = fc + self.stribeck * _exp(-v * v)
+            f_trolley = -dvx * xd - fc * _tanh(xd / veps)
         q_force = N * (kt * current - t_dis) - nnd * qd + J * (f_trolley + f_wind)
         m11 = jeq + mt * J * J
         m12 = m * l * cth * J
@@ -129,32 +140,75 @@ class _Plant:
         det = m11 * m22 - m12 * m12
         return (rhs1 * m22 - m12 * rhs2) / det, (m11 * rhs2 - m12 * rhs1) / det
 
+    def _accel_braked(self, q, qd, th, thd, current, t_dis, f_wind, sgn):
+        m, l, csw, mg = self.k[3], self.k[4], self.k[13], self.k[14]
+        return np.zeros_like(q), (l * np.cos(th) * f_wind - csw * thd - mg * l * np.sin(th)) / (m * l * l)
+
+    def _hold(self, q, th, thd, current, t_dis, f_wind):
+        l1, l1sq, l2sq, m, l, N, mt, jeq, kt, nnd, dvx, fc, veps, csw, mg = self.k
+        c, s = np.cos(q), np.sin(q)
+        J = l1 * c + l1sq * s * c / np.sqrt(l2sq - l1sq * c * c)
+        cth, sth = np.cos(th), np.sin(th)
+        rhs1 = N * (kt * current - t_dis) + J * f_wind + m * l * sth * J * thd * thd
+        thdd = (l * cth * f_wind - csw * thd - mg * l * sth) / (m * l * l)
+        return (m * l * cth * J * thdd - rhs1) / J
+
+    def _rk4(self, acc, q, qd, th, thd, h, current, td, fw, sgn):
+        h2 = 0.5 * h
+        a1, b1 = acc(q, qd, th, thd, current, td, fw, sgn)
+        q2, qd2, th2, thd2 = q + h2 * qd, qd + h2 * a1, th + h2 * thd, thd + h2 * b1
+        a2, b2 = acc(q2, qd2, th2, thd2, current, td, fw, sgn)
+        q3, qd3, th3, thd3 = q + h2 * qd2, qd + h2 * a2, th + h2 * thd2, thd + h2 * b2
+        a3, b3 = acc(q3, qd3, th3, thd3, current, td, fw, sgn)
+        a4, b4 = acc(q + h * qd3, qd + h * a3, th + h * thd3, thd + h * b3, current, td, fw, sgn)
+        return (q + h * (qd + h * (a1 + a2 + a3) / 6.0), qd + h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0,
+                th + h * (thd + h * (b1 + b2 + b3) / 6.0), thd + h * (b1 + 2.0 * b2 + 2.0 * b3 + b4) / 6.0)
+
+    def _rail(self, q, qd, th, thd, h, current, td, fw):
+        """One stick-slip sub-step: stuck scenarios that stay stuck and slipping ones that keep moving
+        the same way are integrated here; the rest (an event inside the sub-step) by their scalar plant."""
+        stuck, f_s = self.stuck, self.f_s
+        yb = self._rk4(self._accel_braked, q, qd, th, thd, h, current, td, fw, 0.0)
+        hold_now = self._hold(q, th, thd, current, td, fw)
+        sgn = np.where(qd != 0.0, np.where(qd > 0, 1.0, -1.0), np.where(hold_now > 0, -1.0, 1.0))
+        yf = self._rk4(self._accel, q, qd, th, thd, h, current, td, fw, sgn)
+        held = stuck & (np.abs(self._hold(yb[0], yb[2], yb[3], current, td, fw)) <= f_s)
+        moving = ~stuck & (yf[1] * sgn > 0.0)
+        out = [np.where(stuck, b, f) for b, f in zip(yb, yf)]
+        for i in np.flatnonzero(~(held | moving)):
+            y, self.stuck[i], _, _ = self.scalar[i]._rail_substep(
+                (float(q[i]), float(qd[i]), float(th[i]), float(thd[i])), h, bool(stuck[i]),
+                float(current[i]), float(td[i]), float(fw[i]))
+            for arr, v in zip(out, y):
+                arr[i] = v
+        return out
+
+    def _halt(self, q, qd, th, thd, mask):
+        """CranePlant._halt where `mask`: the crank stopped, the load's momentum kept."""
+        l1, l1sq, l2sq, m, l, N, mt, jeq = self.k[:8]
+        c, s = np.cos(q), np.sin(q)
+        J = l1 * c + l1sq * s * c / np.sqrt(l2sq - l1sq * c * c)
+        m12, m22 = m * l * np.cos(th) * J, m * l * l
+        return np.where(mask, 0.0, qd), np.where(mask & (qd != 0.0), thd + m12 / m22 * qd, thd)
+
     def step(self, current: np.ndarray, dt: float) -> None:
         n = max(1, int(math.ceil(dt / self.physics_dt - 1e-9)))
         h = dt / n
         q, qd, th, thd, t = self.q, self.qd, self.th, self.thd, self.t
-        acc = self._accel
         for _ in range(n):
             td = np.where(t >= self.t_dis_start, self.t_dis, 0.0)
             fw = self._wind(t)
-            a1, b1 = acc(q, qd, th, thd, current, td, fw)
-            h2 = 0.5 * h
-            a2, b2 = acc(q + h2 * qd, qd + h2 * a1, th + h2 * thd, thd + h2 * b1, current, td, fw)
-            a3, b3 = acc(q + h2 * (qd + h2 * a1), qd + h2 * a2, th + h2 * (thd + h2 * b1), thd + h2 * b2,
-                         current, td, fw)
-            a4, b4 = acc(q + h * (qd + h2 * a2), qd + h * a3, th + h * (thd + h2 * b2), thd + h * b3,
-                         current, td, fw)
-            q = q + h * (qd + h * (a1 + a2 + a3) / 6.0)
-            qd = qd + h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
-            th = th + h * (thd + h * (b1 + b2 + b3) / 6.0)
-            thd = thd + h * (b1 + 2.0 * b2 + 2.0 * b3 + b4) / 6.0
+            if self.stick_slip:
+                q, qd, th, thd = self._rail(q, qd, th, thd, h, current, td, fw)
+            else:
+                q, qd, th, thd = self._rk4(self._accel, q, qd, th, thd, h, current, td, fw, 0.0)
             t += h
             out = (q < self.q_min) | (q > self.q_max)
             if out.any():                                  # inelastic end stop
                 qc = np.minimum(np.maximum(q, self.q_min), self.q_max)
                 stop = out & (((qc == self.q_min) & (qd < 0)) | ((qc == self.q_max) & (qd > 0)))
                 q = np.where(out, qc, q)
-                qd = np.where(stop, 0.0, qd)
+                qd, thd = self._halt(q, qd, th, thd, stop)
         self.q, self.qd, self.th, self.thd, self.t = q, qd, th, thd, t
 
 
@@ -209,6 +263,8 @@ class _Controller:
         self.u_prev = np.zeros(ns)
         self.v = np.zeros(ns)                 # super-twisting integral
         self.t_slow = np.zeros(ns)            # adaptive DOB: slow part of T^
+        self.phi_slow = np.zeros(ns)          # and of its regressor
+        self.rate_lp, self.rate_prev = None, np.zeros(ns)
         self.a_dob = None
 
     def step(self, q: np.ndarray, th: np.ndarray, ref, dt: float):
@@ -238,7 +294,6 @@ class _Controller:
                 st = cfg.sta
                 sgn = np.sign(s)
                 acc = ref.acceleration - st.k1 * np.sqrt(np.abs(s)) * sgn + self.v - g.k_x * s
-                self.v = self.v - st.k2 * sgn * dt
             else:
                 acc = ref.acceleration - self.eta * s / (np.abs(s) + g.delta) - g.k_x * s  # (27), (28)
                 if self.lpf:
@@ -256,13 +311,24 @@ class _Controller:
                 t_hat = self.z - gm_M_qd
         i = (self.inertia * acc / jac + t_hat) / n.torque_per_amp                  # (16)-(22)
         lim = cfg.current_limit
+        sat = (i > lim) | (i < -lim)
         i = np.where(i > lim, lim, np.where(i < -lim, -lim, i))
-        if self.case == 7:
-            ga, m0 = cfg.adob, n.inertia
+        if self.case == 6:                     # conditional integration (controller/super_twisting.py)
+            self.v = np.where(sat & (-sgn * i > 0.0), self.v, self.v - cfg.sta.k2 * sgn * dt)
+        if self.case == 7:                     # controller/adaptive_dob.py, the same operations
+            ga, m0, gm = cfg.adob, n.inertia, cfg.smc.g_m
             a_slow = 1.0 - math.exp(-2.0 * math.pi * ga.slow_cutoff_hz * dt)
+            a_dob = math.exp(-gm * dt)
+            if self.rate_lp is None:
+                self.rate_lp = qd
+            else:
+                self.rate_lp = a_dob * self.rate_lp + (1.0 - a_dob) * self.rate_prev
+            self.rate_prev = qd
+            phi = gm * (qd - self.rate_lp)
             self.t_slow = self.t_slow + a_slow * (t_hat - self.t_slow)
-            rr = t_hat - self.t_slow
-            m = self.inertia + dt * (ga.gamma * rr * (acc / jac) - ga.sigma * (self.inertia - m0))
+            self.phi_slow = self.phi_slow + a_slow * (phi - self.phi_slow)
+            rr, phi_f = t_hat - self.t_slow, phi - self.phi_slow
+            m = self.inertia + dt * (ga.gamma * rr * phi_f - ga.sigma * (self.inertia - m0))
             self.inertia = np.minimum(np.maximum(m, ga.min_ratio * m0), ga.max_ratio * m0)
         self.last_current = i
         return e, i

@@ -10,12 +10,14 @@ Everything runs in subprocesses on the given bus; results are printed and writte
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -173,7 +175,9 @@ def stages(seconds: float, rates: list[float]) -> list[tuple[str, float]]:
 def run_bench(bus_argv: list[str], bus_kw: dict, seconds: float, rates: list[float], out=print) -> dict:
     """`out(stage)` is called as each stage of `stages(seconds, rates)` starts."""
     exp = ExperimentConfig()
-    res: dict = {"machine": {"cpus": len(__import__("os").sched_getaffinity(0)), "python": sys.version.split()[0]}}
+    from hil.provenance import git_revision, iso
+    res: dict = {"machine": {"cpus": len(__import__("os").sched_getaffinity(0)), "python": sys.version.split()[0]},
+                 "measured_at": {"commit": git_revision(), "date": iso(time.time())}}
     names = iter(name for name, _ in stages(seconds, rates))
     out(next(names))
     res["step_cost_us"] = step_cost(exp)
@@ -210,7 +214,8 @@ def run_bench(bus_argv: list[str], bus_kw: dict, seconds: float, rates: list[flo
         t, t_off = r["timing"], r_off["timing"]
         entry = {"controller": {"wake_jitter_us": t["wake_jitter_us"], "overruns": t["overruns"], "cycles": t["cycles"],
                                 "overruns_per_1000": round(1000 * t["overruns"] / max(t["cycles"], 1), 2),
-                                "compute_us": t["compute_us"], "echo_latency_us": t["latency_us"], "result": r["result"],
+                                "compute_us": t["compute_us"], "phases_us": t.get("phases_us"),
+                                "echo_latency_us": t["latency_us"], "result": r["result"],
                                 "telemetry": r.get("telemetry")},
                  "controller_telemetry_off": {"wake_jitter_us": t_off["wake_jitter_us"], "overruns": t_off["overruns"],
                                               "cycles": t_off["cycles"],
@@ -244,4 +249,83 @@ def summary_table(res: dict) -> str:
         lines.append(f"{rate:>5}Hz {q(c['wake_jitter_us']):>16} {str(e.get('p99_ratio_vs_stdlib_loop')):>15} "
                      f"{str(e.get('p99_ratio_vs_cyclictest', '-')):>14} {str(e.get('p99_ratio_telemetry_on_vs_off')):>17} "
                      f"{c['overruns_per_1000']:>14}  {c['result']}")
+    for rate, e in res["jitter"].items():
+        ph = e["controller"].get("phases_us")
+        if ph:
+            lines.append(f"{rate:>5}Hz cycle phases [us, median / p99]: " + ", ".join(
+                f"{p.removesuffix('_us')} {q(v, 'median')} / {q(v)}" for p, v in ph.items()))
+    return "\n".join(lines)
+
+
+# --- hil bench --compare ------------------------------------------------------------------------
+
+# The figures a comparison checks: (pattern of the dotted path in the JSON, what is worse, floor).
+# A figure's "worse factor" is new / old where higher is worse and old / new where lower is;
+# `floor` is added to both sides (0.5 overruns per 1000 is noise, not a factor of infinity over 0).
+# Same-run ratios (against the stdlib loop, cyclictest, a ping-pong) come first: on a noisy host
+# they move less than the absolute figures beside them.
+COMPARED = (
+    ("jitter.*.p99_ratio_vs_stdlib_loop", "higher", 0.0),
+    ("jitter.*.p99_ratio_vs_cyclictest", "higher", 0.0),
+    ("latency_overhead_ratio", "higher", 0.0),
+    ("lockstep.x_real_time_median", "lower", 0.0),
+    ("step_cost_us.*.median", "higher", 0.0),
+    ("jitter.*.controller.overruns_per_1000", "higher", 1.0),
+    ("jitter.*.controller.compute_us.median", "higher", 0.0),
+    ("jitter.*.controller.phases_us.*.median", "higher", 2.0),     # a phase of a few us: +2 us is noise
+    ("jitter.*.controller.wake_jitter_us.p99", "higher", 0.0),
+    ("jitter.*.controller.echo_latency_us.median", "higher", 0.0),
+)
+
+
+def _flat(d, prefix="") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        elif isinstance(v, (int, float)) and not isinstance(v, bool) or v is None:
+            out[key] = v
+    return out
+
+
+@dataclass(frozen=True)
+class Compared:
+    figure: str           # dotted path in the bench JSON
+    old: float | None
+    new: float | None
+    worse: float          # factor by which the new figure is worse (< 1: better); nan if not measured
+    regressed: bool
+
+
+def compare(old: dict, new: dict, threshold: float) -> list[Compared]:
+    """Each COMPARED figure of the baseline `old` against `new`: regressed when worse by more than
+    `threshold` (a factor), or measured in the baseline and missing now."""
+    from fnmatch import fnmatchcase
+    fo, fn = _flat(old), _flat(new)
+    rows = []
+    for pattern, worse_is, floor in COMPARED:
+        for key in sorted(k for k in fo if fnmatchcase(k, pattern)):
+            a, b = fo[key], fn.get(key)
+            if a is None:
+                continue                                  # not measured in the baseline either
+            if b is None:
+                rows.append(Compared(key, a, None, math.nan, True))
+                continue
+            hi, lo = (b, a) if worse_is == "higher" else (a, b)
+            w = (hi + floor) / (lo + floor) if lo + floor > 0 else (1.0 if hi + floor == 0 else math.inf)
+            rows.append(Compared(key, a, b, w, w > threshold))
+    return rows
+
+
+def compare_table(rows: list[Compared], threshold: float, baseline: dict) -> str:
+    src = baseline.get("measured_at", {})
+    lines = [f"against the baseline of commit {src.get('commit', '?')} ({src.get('date', '?')}), "
+             f"regression = worse by more than {threshold:g}x:",
+             f"{'figure':<48} {'baseline':>10} {'now':>10} {'worse by':>9}"]
+    for r in rows:
+        now = "missing" if r.new is None else f"{r.new:.4g}"
+        lines.append(f"{r.figure:<48} {r.old:>10.4g} {now:>10} {r.worse:>8.2f}x" + ("  REGRESSION" if r.regressed else ""))
+    bad = sum(r.regressed for r in rows)
+    lines.append(f"{bad} of {len(rows)} figures regressed" if bad else f"no regression in {len(rows)} figures")
     return "\n".join(lines)

@@ -1,10 +1,11 @@
-"""The paper's figures (Figs. 8-16) from recorded or simulated runs, with matplotlib (extra `plot`).
+"""The paper's figures (Figs. 4-16) from recorded or simulated runs, with matplotlib (extra `plot`).
 
 Per case (Figs. 8-13): command vs actual trolley position, position error, sway angle vs its
 reference, sliding function, motor current with the current limit and the DOB's disturbance
-estimate in amperes. Across cases (Figs. 14-16): position error, sway and current compared; the
-error and sway axes are symmetric-log so a failing case 1 (0.3 m) does not flatten cases 4-5
-(sub-millimetre), and the currents get one panel each (chattering cases would hide the others).
+estimate in amperes. Across cases: the trajectory (Figs. 4-7), then (Figs. 14-16) position error,
+sway and current compared; the error and sway axes are symmetric-log (decade ticks) so a failing
+case 1 (0.3 m) does not flatten cases 4-5 (sub-millimetre), and the currents get one panel each
+(chattering cases would hide the others).
 Every panel marks the arrival window Table II reads; a safety stop is a red line. `overlay`
 draws two runs of one case on the same axes (real time vs offline).
 
@@ -76,34 +77,61 @@ def _label(key) -> str:
     return key if isinstance(key, str) else f"case {key}"
 
 
+def _symlog_ticks(ax, linthresh: float, top: float) -> None:
+    """Decades only (0, +-linthresh, +-10 linthresh, ...) up to `top`: symlog's default ticks overlap."""
+    ticks, v = [0.0], linthresh
+    while v <= top * 1.0001:
+        ticks += [v, -v]
+        v *= 10.0
+    ax.set_yticks(sorted(ticks))
+    ax.set_yticklabels([f"{t:g}" for t in sorted(ticks)])
+    ax.minorticks_off()
+
+
 def figure_compare(runs: dict, cfg, window: tuple[float, float], stops: dict | None = None):
-    """Figs. 14-16: position error and sway of all cases (symmetric-log axes), then one current panel per
+    """The trajectory (Figs. 4-7: commanded position, velocity, acceleration, sway reference), then
+    Figs. 14-16: position error and sway of all cases (symmetric-log axes), and one current panel per
     case. Keys are case numbers, or labels (str) when comparing recorded runs."""
+    from controller.trajectory import Trajectory
     plt = _plt()
     stops = stops or {}
     n = len(runs)
-    fig, ax = plt.subplots(2 + n, 1, figsize=(8.5, 5 + 1.6 * n), sharex=True,
-                           gridspec_kw={"height_ratios": [2.2, 2.2] + [1] * n})
+    fig, ax = plt.subplots(4 + n, 1, figsize=(9, 8 + 1.3 * n), sharex=True,
+                           gridspec_kw={"height_ratios": [1.4, 1.4, 2.4, 2.4] + [1] * n})
+    t = next(iter(runs.values()))["time"]
+    traj = Trajectory(cfg.trajectory, cfg.controller.nominal)
+    refs = [traj.sample(float(k)) for k in t]
+    ax[0].plot(t, [r.position for r in refs], "k", lw=1.0, label="x_cmd [m] (Fig. 4)")
+    ax[0].plot(t, [r.velocity for r in refs], "C0", lw=1.0, label="x_cmd' [m/s] (Fig. 5)")
+    ax[0].plot(t, [r.acceleration for r in refs], "C3", lw=1.0, label="x_cmd'' [m/s^2] (Fig. 6)")
+    ax[0].set_ylabel("trajectory")
+    ax[0].legend(loc="center right", fontsize=9)
+    ax[1].plot(t, [np.degrees(r.sway) for r in refs], "k", lw=1.0)
+    ax[1].set_ylabel("sway reference\n[deg] (Fig. 7)")
     for case, d in runs.items():
-        ax[0].plot(d["time"], d["position_error"] * 1e3, lw=0.8, label=_label(case))
-        ax[1].plot(d["time"], np.degrees(d["sway_angle"]), lw=0.8, label=_label(case))
-    ax[0].set_yscale("symlog", linthresh=1.0)           # linear within +-1 mm, logarithmic beyond
-    ax[0].set_ylabel("position error [mm]\n(symlog)")
-    ax[1].set_yscale("symlog", linthresh=0.05)          # linear within the sway settling band
-    ax[1].set_ylabel("sway angle [deg]\n(symlog)")
-    ax[0].legend(loc="upper right", fontsize=7, ncol=n)
+        ax[2].plot(d["time"], d["position_error"] * 1e3, lw=0.9, label=_label(case))
+        ax[3].plot(d["time"], np.degrees(d["sway_angle"]), lw=0.9, label=_label(case))
+    ax[2].set_yscale("symlog", linthresh=1.0)           # linear within +-1 mm, logarithmic beyond
+    _symlog_ticks(ax[2], 1.0, max(float(np.abs(d["position_error"]).max()) * 1e3 for d in runs.values()))
+    ax[2].set_ylabel("position error [mm]\n(symlog)")
+    ax[3].set_yscale("symlog", linthresh=0.05)          # linear within the sway settling band
+    _symlog_ticks(ax[3], 0.05, max(float(np.degrees(np.abs(d["sway_angle"])).max()) for d in runs.values()))
+    ax[3].set_ylabel("sway angle [deg]\n(symlog)")
+    handles, labels = ax[2].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=min(n, 7), fontsize=10, frameon=False)
     lim = cfg.controller.current_limit
-    for a, (case, d) in zip(ax[2:], runs.items()):
+    for a, (case, d) in zip(ax[4:], runs.items()):
         a.plot(d["time"], d["current_cmd"], lw=0.5)
-        for s in (lim, -lim):
-            a.axhline(s, color="0.4", ls=":", lw=0.8)
-        a.set_ylabel(f"{_label(case)}\n[A]")
-        a.set_ylim(-1.1 * lim, 1.1 * lim)
+        for s_ in (lim, -lim):
+            a.axhline(s_, color="0.4", ls=":", lw=0.8)
+        a.set_ylabel(f"{_label(case)}\n[A]", rotation=0, ha="right", va="center")
+        a.set_ylim(-1.15 * lim, 1.15 * lim)
+        a.set_yticks([-lim, 0.0, lim])                  # three ticks: stacked panels do not collide
     for i, a in enumerate(ax):
-        case = list(runs)[i - 2] if i >= 2 else None
+        case = list(runs)[i - 4] if i >= 4 else None
         _mark(a, window, stops.get(case) if case is not None else None)
     ax[-1].set_xlabel("time [s]")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     return fig
 
 

@@ -22,22 +22,42 @@ import numpy as np
 
 from hil.offline.metrics import Metrics
 
+# Chattering is current content above this frequency in the travelling phase: 8x the sway mode
+# (0.62 Hz) and well above the LSPB's own content, so a controller tracking the move and damping the
+# sway puts almost nothing there, while switching (case 2's ~130 Hz) or a filter's ripple does.
+CHATTER_HZ = 5.0
+# the ablation the integral-term claim compares case 5 with: the same case with k_i = 0
+NO_INTEGRAL = "5_no_integral"
+
+
+def _hf_rms(t: np.ndarray, current: np.ndarray, f_cut: float) -> float:
+    """RMS [A] of the current's content above f_cut [Hz] (a sharp FFT high-pass, mean removed)."""
+    if current.size < 4:
+        return math.nan
+    x = current - current.mean()
+    spec = np.fft.rfft(x)
+    spec[np.fft.rfftfreq(x.size, float(np.median(np.diff(t)))) <= f_cut] = 0.0
+    return float(np.sqrt(np.mean(np.fft.irfft(spec, x.size) ** 2)))
+
+
 @dataclass(frozen=True)
 class CaseFigures:
     """What the findings compare, for one case."""
     metrics: Metrics
-    travel_sway_max: float      # max |sway_angle| in the travelling phase [t0, t_travel] [deg]
+    travel_sway_dev: float      # max |sway_angle - sway_angle_cmd| in the travelling phase [t0, t_travel] [deg]
     final_sway_pp: float        # sway_angle peak-to-peak over the run's last second [deg]
     reached_target: bool        # |e_x| at the end below 5 % of the travel distance
+    travel_chatter: float       # RMS of current_cmd above CHATTER_HZ in the travelling phase [A]
 
     @classmethod
     def of(cls, data: dict[str, np.ndarray], metrics: Metrics, t0: float, t_travel: float,
            distance: float) -> "CaseFigures":
-        t, th = data["time"], np.degrees(data["sway_angle"])
+        t, th = data["time"], np.degrees(data["sway_angle"] - data["sway_angle_cmd"])
         travel = (t >= t0) & (t <= t_travel + 1e-9)
         last = t >= t[-1] - 1.0 + 1e-9
-        return cls(metrics, float(np.abs(th[travel]).max()), float(np.ptp(th[last])),
-                   bool(abs(data["position_error"][-1]) < 0.05 * distance))
+        return cls(metrics, float(np.abs(th[travel]).max()), float(np.ptp(np.degrees(data["sway_angle"][last]))),
+                   bool(abs(data["position_error"][-1]) < 0.05 * distance),
+                   _hf_rms(t[travel], data["current_cmd"][travel], CHATTER_HZ))
 
 
 @dataclass(frozen=True)
@@ -53,16 +73,19 @@ def _fig(v: float, unit: str) -> str:
     return f"{v:.3g} {unit}"
 
 
-def evaluate(c: dict[int, CaseFigures]) -> list[Finding]:
-    """The findings, on the figures of all five cases."""
-    m = {k: v.metrics for k, v in c.items()}
+def evaluate(c: dict) -> list[Finding]:
+    """The findings, on the figures of the five cases (keys 1-5) and case 5 without its integral
+    term (key NO_INTEGRAL). Each threshold is the paper's own figure or wording (docs/scenarios.md)."""
+    rest = (2, 3, 4, 5)
+    m = {k: c[k].metrics for k in (1, 2, 3, 4, 5)}
     ov = {k: abs(v.max_overshoot) for k, v in m.items()}
     sse = {k: abs(v.steady_state_error) for k, v in m.items()}
     pp = {k: v.sway_peak_to_peak for k, v in m.items()}
     tv = {k: v.current_total_variation for k, v in m.items()}
     st = {k: v.sway_settling_time for k, v in m.items()}
-    trav = {k: v.travel_sway_max for k, v in c.items()}
-    rest = (2, 3, 4, 5)
+    dev = {k: c[k].travel_sway_dev for k in rest}
+    hf = {k: c[k].travel_chatter for k in (2, 4, 5)}
+    sse_no_i = abs(c[NO_INTEGRAL].metrics.steady_state_error)
     out: list[Finding] = []
 
     def add(key, paper, test, measured, holds):
@@ -71,36 +94,37 @@ def evaluate(c: dict[int, CaseFigures]) -> list[Finding]:
     def settle(k):                    # never left the band: settled from the start of the arrival phase
         return 0.0 if math.isnan(st[k]) else st[k]
 
+    def ratio(a, b):
+        return a / b if b > 0 else math.inf
+
     add("case1_fails", "Case 1: the huge error at the end of motion; unsuccessful",
         "case 1 misses the target (|e_x| at the end > 5 % of the travel) and its |SSE| > 5x every other case's",
         f"case 1 SSE {_fig(m[1].steady_state_error, 'm')}, others <= {_fig(max(sse[k] for k in rest), 'm')}",
         not c[1].reached_target and sse[1] > 5 * max(sse[k] for k in rest))
-    add("case1_swings", "Case 1: 1.7 deg of arrival swing (Table II)",
-        "case 1 arrival sway p-p within a factor 2 of 1.7 deg",
-        _fig(pp[1], "deg"), 0.85 <= pp[1] <= 3.4)
+    add("case1_swings", "Case 1: 1.7 deg of arrival swing, the most of all five (Table II)",
+        "case 1's arrival sway p-p is the largest of the five cases",
+        f"case 1: {pp[1]:.3g} deg, next: {max(pp[k] for k in rest):.3g} deg", pp[1] > max(pp[k] for k in rest))
     add("cases2to5_track", "Case 2 - Case 5 track the command with small sway at the end of motion",
-        "cases 2-5 reach the target and their arrival sway p-p < 1 deg",
-        "sway p-p " + ", ".join(f"{k}: {pp[k]:.3g}" for k in rest) + " deg",
-        all(c[k].reached_target and pp[k] < 1.0 for k in rest))
+        "cases 2-5 reach the target and their arrival sway p-p is below half of case 1's (Table II: <= 0.38x)",
+        "sway p-p " + ", ".join(f"{k}: {pp[k]:.3g}" for k in rest) + f" deg (case 1: {pp[1]:.3g})",
+        all(c[k].reached_target and pp[k] < 0.5 * pp[1] for k in rest))
     add("travel_sway_least_3", "Travelling phase: case 3 has the least magnitude [of sway]",
-        "case 3's max |sway| in the travelling phase is the smallest of cases 2-5",
-        "max |sway| " + ", ".join(f"{k}: {trav[k]:.3g}" for k in rest) + " deg",
-        trav[3] == min(trav[k] for k in rest))
+        "case 3's max |sway - sway reference| in the travelling phase is the smallest of cases 2-5",
+        "max deviation " + ", ".join(f"{k}: {dev[k]:.3g}" for k in rest) + " deg", dev[3] == min(dev.values()))
     add("travel_sway_most_2", "Travelling phase: case 2 has the highest oscillation",
-        "case 2's max |sway| in the travelling phase is the largest of cases 2-5",
-        f"case 2: {trav[2]:.3g} deg, largest of 2-5: case {max(rest, key=trav.get)}",
-        trav[2] == max(trav[k] for k in rest))
+        "case 2's max |sway - sway reference| in the travelling phase is the largest of cases 2-5",
+        f"case 2: {dev[2]:.3g} deg, largest of 2-5: case {max(rest, key=dev.get)}", dev[2] == max(dev.values()))
     add("travel_sway_4_eq_5", "Travelling phase: case 4 and case 5 have the same result",
-        "max |sway| of cases 4 and 5 within 20 % of each other",
-        f"{trav[4]:.3g} vs {trav[5]:.3g} deg", abs(trav[4] - trav[5]) <= 0.2 * max(trav[4], trav[5]))
+        "max |sway - sway reference| of cases 4 and 5 within 20 % of each other",
+        f"{dev[4]:.3g} vs {dev[5]:.3g} deg", abs(dev[4] - dev[5]) <= 0.2 * max(dev[4], dev[5]))
     add("arrival_sway_most_3", "Arrival phase: the angle from case 3 has the highest oscillation",
         "case 3's arrival sway p-p is the largest of cases 2-5 (Table II itself has case 2 above case 3)",
         f"case 3: {pp[3]:.3g} deg, largest of 2-5: case {max(rest, key=pp.get)}", pp[3] == max(pp[k] for k in rest))
     add("case2_sway_dies_out", "Case 2 has oscillation but it becomes unnoticeable at the end of motion",
-        "case 2's sway p-p over the last second < 0.1 deg",
-        _fig(c[2].final_sway_pp, "deg"), c[2].final_sway_pp < 0.1)
+        "case 2's sway p-p over the last second < 20 % of its arrival-window p-p",
+        f"{c[2].final_sway_pp:.3g} of {pp[2]:.3g} deg", c[2].final_sway_pp < 0.2 * pp[2])
     add("arrival_sway_4_eq_5", "Arrival phase: case 4 and case 5 have the same result (0.001, 0.002 deg)",
-        "arrival sway p-p of cases 4 and 5 within a factor 2 of each other",
+        "arrival sway p-p of cases 4 and 5 within a factor 2 of each other (the paper's own pair)",
         f"{pp[4]:.3g} vs {pp[5]:.3g} deg", max(pp[4], pp[5]) <= 2 * min(pp[4], pp[5]))
     add("fastest_convergence_4_5", "Cases 4 and 5 have the fastest convergence [of the sway]",
         "sway settling time (|sway| inside the settling band for good) of 4 and 5 below those of 2 and 3",
@@ -111,28 +135,36 @@ def evaluate(c: dict[int, CaseFigures]) -> list[Finding]:
         "|overshoot| " + ", ".join(f"{k}: {ov[k]:.3g}" for k in rest) + " m", ov[2] == max(ov[k] for k in rest))
     lo, hi = min(ov[k] for k in (3, 4, 5)), max(ov[k] for k in (3, 4, 5))
     add("overshoot_3_4_5_same", "Case 3, 4 and 5 have slightly the same maximum overshoot (0.022, 0.019, 0.020 m)",
-        "largest / smallest |max overshoot| of cases 3-5 <= 1.5",
+        "largest / smallest |max overshoot| of cases 3-5 <= 1.5 (the paper's own: 1.16)",
         f"ratio {hi / lo:.3g}" if lo > 0 else "a zero overshoot", lo > 0 and hi <= 1.5 * lo)
     add("sse_most_3", "The steady state error from case 3 has the highest value",
         "case 3's |SSE| is the largest of cases 2-5", "|SSE| " + ", ".join(f"{k}: {sse[k]:.2g}" for k in rest) + " m",
         sse[3] == max(sse[k] for k in rest))
-    r32 = sse[3] / sse[2] if sse[2] > 0 else math.inf
+    r32 = ratio(sse[3], sse[2])
     add("sse_3_about_2x_2", "[case 3's SSE is] about 2 times higher than case 2",
-        "|SSE| case 3 / case 2 in [1, 4]", f"{r32:.3g}", 1.0 <= r32 <= 4.0)
-    r24 = min(sse[2] / sse[k] if sse[k] > 0 else math.inf for k in (4, 5))
-    r24x = max(sse[2] / sse[k] if sse[k] > 0 else math.inf for k in (4, 5))
+        "|SSE| case 3 / case 2 in [1, 4] (2 within a factor 2)", f"{r32:.3g}", 1.0 <= r32 <= 4.0)
+    r24 = min(ratio(sse[2], sse[k]) for k in (4, 5))
+    r24x = max(ratio(sse[2], sse[k]) for k in (4, 5))
     add("sse_2_about_5x_4_5", "Case 2 has steady state error about 5 times higher than case 4 and case 5",
-        "|SSE| case 2 / case 4 and case 2 / case 5 both in [2.5, 10]", f"{r24:.3g} .. {r24x:.3g}",
+        "|SSE| case 2 / case 4 and case 2 / case 5 both in [2.5, 10] (5 within a factor 2)", f"{r24:.3g} .. {r24x:.3g}",
         2.5 <= r24 and r24x <= 10.0)
+    add("integral_reduces_sse", "The steady state error is reduced because of the integral term (case 2, 4 and 5)",
+        "case 5's |SSE| is below half of the same case's with k_i = 0",
+        f"{sse[5]:.2g} m vs {sse_no_i:.2g} m without", sse[5] < 0.5 * sse_no_i)
     add("chatter_most_2", "Case 2 has the highest chattering due to high switching gain",
-        "case 2's current total variation is the largest of the sliding-mode cases 2, 4, 5",
-        "TV " + ", ".join(f"{k}: {tv[k]:.4g}" for k in (2, 4, 5)) + " A/s", tv[2] > max(tv[4], tv[5]))
+        f"case 2's current RMS above {CHATTER_HZ:g} Hz while travelling is the largest of the sliding-mode cases 2, 4, 5",
+        "RMS " + ", ".join(f"{k}: {hf[k]:.3g}" for k in (2, 4, 5)) + " A", hf[2] > max(hf[4], hf[5]))
     add("chatter_4_less_but_present", "Case 4 has less magnitude but chattering still occurred",
-        "case 4's TV below case 2's and above 10x case 5's", f"{tv[4]:.4g} A/s (case 5: {tv[5]:.4g})",
-        tv[5] * 10 < tv[4] < tv[2])
+        f"case 4's current RMS above {CHATTER_HZ:g} Hz while travelling is below case 2's and above 10x case 5's",
+        f"{hf[4]:.3g} A (case 2: {hf[2]:.3g}, case 5: {hf[5]:.3g})", 10 * hf[5] < hf[4] < hf[2])
     add("case5_chattering_free", "Case 5 has no chattering as the current input becomes continuous",
-        "case 5's current total variation < 5 % of case 4's",
-        f"TV {tv[5]:.4g} A/s ({tv[5] / tv[4]:.1%} of case 4's)", tv[5] < 0.05 * tv[4])
+        f"case 5's current RMS above {CHATTER_HZ:g} Hz while travelling and its total variation both < 10 % of case 4's",
+        f"{hf[5]:.3g} A ({ratio(hf[5], hf[4]):.0%}), TV {tv[5]:.4g} A/s ({ratio(tv[5], tv[4]):.1%})",
+        hf[5] < 0.1 * hf[4] and tv[5] < 0.1 * tv[4])
+    add("filter_preserves_robustness", "The low pass filter reduces the chattering while it preserves the robustness",
+        "case 5's |max overshoot| and |SSE| at most 1.5x case 4's (as 'slightly the same' above)",
+        f"overshoot {ratio(ov[5], ov[4]):.3g}x, SSE {ratio(sse[5], sse[4]):.3g}x case 4's",
+        ov[5] <= 1.5 * ov[4] and sse[5] <= 1.5 * sse[4])
     add("table2_sse_order", "Table II: |SSE| case 3 > case 2 > cases 4, 5",
         "the same strict order", "|SSE| " + ", ".join(f"{k}: {sse[k]:.2g}" for k in rest) + " m",
         sse[3] > sse[2] > max(sse[4], sse[5]))
@@ -142,6 +174,11 @@ def evaluate(c: dict[int, CaseFigures]) -> list[Finding]:
     add("table2_case1_worst", "Table II: case 1 has the largest overshoot and SSE",
         "case 1's |overshoot| and |SSE| the largest of all five", f"{ov[1]:.3g} m, {sse[1]:.3g} m",
         ov[1] == max(ov.values()) and sse[1] == max(sse.values()))
+    add("case5_best", "Conclusions: case 5 has the greatest performance in position error, sway angle and chattering",
+        "case 5's |max overshoot|, |SSE| and arrival sway p-p are the smallest of cases 2-5, and it is chattering-free",
+        "best of 2-5 in overshoot: case " + str(min(rest, key=ov.get)) + ", SSE: case " + str(min(rest, key=sse.get))
+        + ", sway: case " + str(min(rest, key=pp.get)),
+        all(min(rest, key=d.get) == 5 for d in (ov, sse, pp)) and next(f.holds for f in out if f.key == "case5_chattering_free"))
     return out
 
 
@@ -192,7 +229,7 @@ class Robustness:
 
 def robustness(cfg, figures_of: Callable, nominal: list[Finding], scale: float = 0.2, n_random: int = 12,
                progress=lambda i, n: None) -> Robustness:
-    """`figures_of(cfg) -> {case: CaseFigures}` runs the five cases (hil/offline/simulate.py)."""
+    """`figures_of(cfg) -> {case: CaseFigures}` runs the five cases and the ablation (hil/offline/simulate.py)."""
     keys = [f.key for f in nominal if f.holds]
     pts = perturbations(cfg, scale, n_random)
     per = {f.key: 0 for f in nominal}

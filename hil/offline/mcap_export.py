@@ -21,11 +21,9 @@ import numpy as np
 
 from controller.errors import ConfigError
 from hil.offline.report import read_csv
-from runtime.row import COLUMNS, row_schema
+from runtime.row import COLUMNS, TIMING_UNITS, row_schema
 
 CRANE_DBC = Path(__file__).resolve().parents[2] / "drivers" / "crane.dbc"
-TIMING_UNITS = {"cycle": ("-", "control cycle number"), "wake_jitter_us": ("us", "wake-up lateness of the cycle"),
-                "compute_us": ("us", "cycle compute time"), "latency_us": ("us", "command -> answer latency")}
 
 
 def _schema(title: str, props: dict[str, tuple[str, str]], kind="number") -> bytes:

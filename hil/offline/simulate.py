@@ -8,7 +8,7 @@ bus is bit-identical to this one for every backend.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -32,8 +32,10 @@ class RunResult:
     metrics: Metrics
 
 
-def run_offline(cfg: ExperimentConfig, case: int) -> RunResult:
-    plant = CranePlant(cfg.rig, cfg.disturbances)
+def run_offline(cfg: ExperimentConfig, case: int, plant: CranePlant | None = None) -> RunResult:
+    """The case on the configured rig; `plant`: run on this one instead (e.g. an audited CranePlant
+    of the same configuration, to read its energy balance afterwards)."""
+    plant = plant or CranePlant(cfg.rig, cfg.disturbances)
     camera = PsdCamera(cfg.psd)
     camera.prime(plant.state.theta)
     traj = Trajectory(cfg.trajectory, cfg.controller.nominal)
@@ -74,12 +76,16 @@ def metrics_of(cfg: ExperimentConfig, data: dict[str, np.ndarray]) -> Metrics:
                            tr.t0, tr.t_travel, cfg.controller.current_limit, cfg.metrics)
 
 
-def figures_of(cfg: ExperimentConfig, cases=PAPER_CASES) -> dict:
-    """The five cases run offline, as the figures the Section IV findings compare (hil/offline/findings.py)."""
-    from hil.offline.findings import CaseFigures
+def figures_of(cfg: ExperimentConfig, runs: dict | None = None) -> dict:
+    """The five cases and case 5 without its integral term (k_i = 0) run offline, as the figures the
+    Section IV findings compare (hil/offline/findings.py); `runs`: {case: (data, metrics)} already run."""
+    from hil.offline.findings import NO_INTEGRAL, CaseFigures
     tr = cfg.trajectory
-    out = {}
-    for c in cases:
-        r = run_offline(cfg, c)
-        out[c] = CaseFigures.of(r.data, r.metrics, tr.t0, tr.t_travel, abs(tr.end_position - tr.start_position))
-    return out
+    runs = dict(runs or {})
+    no_i = replace(cfg, controller=replace(cfg.controller, smc=replace(cfg.controller.smc, k_i=0.0)))
+    for key, c, conf in [(k, k, cfg) for k in PAPER_CASES] + [(NO_INTEGRAL, 5, no_i)]:
+        if key not in runs:
+            r = run_offline(conf, c)
+            runs[key] = (r.data, r.metrics)
+    return {k: CaseFigures.of(runs[k][0], runs[k][1], tr.t0, tr.t_travel, abs(tr.end_position - tr.start_position))
+            for k in list(PAPER_CASES) + [NO_INTEGRAL]}

@@ -13,10 +13,11 @@ import csv
 import math
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from controller.errors import ConfigError, require
+from controller.errors import require
 from hil.offline.batch import run_batch
 from hil.offline.metrics import Metrics, compute_metrics
 
@@ -117,8 +118,21 @@ METRICS = ("max_overshoot", "steady_state_error", "sway_peak_to_peak", "current_
            "saturation_share")
 
 
-def run_sweep(exp, case: int, progress=lambda done, total: None) -> SweepResult:
+# One factor taken out of every drawn scenario at a time (`hil sweep --counterfactuals`): the same
+# draws otherwise, so the change in the failure rate is that factor's share.
+COUNTERFACTUALS: dict[str, Callable] = {
+    "no gust": lambda c: replace(c, disturbances=replace(c.disturbances, wind="none")),
+    "no drag torque": lambda c: replace(c, disturbances=replace(c.disturbances, actuator_torque=0.0)),
+    "no Stribeck peak (F_s = F_c)": lambda c: replace(c, rig=replace(c.rig, static_friction=c.rig.coulomb_friction)),
+    "no rail friction": lambda c: replace(c, rig=replace(c.rig, coulomb_friction=0.0, static_friction=0.0)),
+    "ideal camera (no latency, no noise)": lambda c: replace(c, psd=replace(c.psd, latency_s=0.0, noise_std=0.0)),
+}
+
+
+def run_sweep(exp, case: int, progress=lambda done, total: None, remove: str | None = None) -> SweepResult:
+    """The case over the drawn scenarios; `remove`: a COUNTERFACTUALS key, that factor taken out of each."""
     import time
+    change = COUNTERFACTUALS[remove] if remove is not None else (lambda c: c)
     sw = exp.sweep
     t_start = time.perf_counter()
     params, metrics = [], []
@@ -130,7 +144,7 @@ def run_sweep(exp, case: int, progress=lambda done, total: None) -> SweepResult:
         cfgs = []
         for i in idx:
             c, p = scenario(exp, i)
-            cfgs.append(c)
+            cfgs.append(change(c))
             params.append({"scenario": i, **p})
         b = run_batch(cfgs, case, progress=lambda k, n, base=done, m=len(cfgs): progress(base + k * m, total))
         for j in range(len(cfgs)):
@@ -138,9 +152,13 @@ def run_sweep(exp, case: int, progress=lambda done, total: None) -> SweepResult:
                                            tr.t0, tr.t_travel, exp.controller.current_limit, exp.metrics))
         done += len(cfgs) * (exp.n_steps + 1)
         progress(done, total)
-    failed = np.array([not (abs(m.max_overshoot) <= sw.limit_overshoot_m and abs(m.steady_state_error) <= sw.limit_sse_m
-                            and m.sway_peak_to_peak <= sw.limit_sway_deg) for m in metrics])
-    return SweepResult(case, params, metrics, failed, time.perf_counter() - t_start)
+    return SweepResult(case, params, metrics, failed_of(metrics, sw), time.perf_counter() - t_start)
+
+
+def failed_of(metrics: list[Metrics], sw: SweepConfig) -> np.ndarray:
+    """Per run: outside a pass limit (|overshoot|, |SSE| either sign, sway p-p; a nan figure fails)."""
+    return np.array([not (abs(m.max_overshoot) <= sw.limit_overshoot_m and abs(m.steady_state_error) <= sw.limit_sse_m
+                          and m.sway_peak_to_peak <= sw.limit_sway_deg) for m in metrics])
 
 
 def distribution_table(r: SweepResult, exp) -> str:
@@ -159,6 +177,28 @@ def distribution_table(r: SweepResult, exp) -> str:
                  f"{sw.limit_overshoot_m} m, |SSE| <= {sw.limit_sse_m} m, sway p-p <= {sw.limit_sway_deg} deg "
                  "(p95 of overshoot and SSE are of magnitudes)")
     return "\n".join(lines)
+
+
+def counterfactual_table(exp, base: SweepResult, progress=lambda name, done, total: None) -> str:
+    """The failure rate with each factor of COUNTERFACTUALS removed on the same draws, and of the base
+    run by the gust's start time: the sweep's failures explained by what removes them."""
+    n = len(base.metrics)
+    rows = [f"case {base.case}, the same {n} draws with one factor removed at a time:",
+            f"{'change':<38} {'failure rate':>12} {'median sway p-p [deg]':>22}", "-" * 74]
+
+    def row(name, r):
+        sway = np.nanmedian([m.sway_peak_to_peak for m in r.metrics])
+        rows.append(f"{name:<38} {r.failed.mean():>11.1%} {sway:>22.3g}")
+    row("none", base)
+    for name in COUNTERFACTUALS:
+        row(name, run_sweep(exp, base.case, progress=lambda d, t, name=name: progress(name, d, t), remove=name))
+    starts = np.array([p["gust_start"] for p in base.params])
+    gusty = np.array([p["gust_force"] > 0 for p in base.params])
+    edges = np.unique(np.round(np.linspace(exp.trajectory.t0, max(exp.trajectory.t0, exp.trajectory.duration - 1.0), 7)))
+    rows.append("failure rate by the gust's start time (base run): " + ", ".join(
+        f"[{a:g}, {b:g}) s {base.failed[sel].mean():.0%} of {int(sel.sum())}"
+        for a, b in zip(edges[:-1], edges[1:]) if (sel := gusty & (starts >= a) & (starts < b)).any()))
+    return "\n".join(rows)
 
 
 def write_outputs(out: Path, r: SweepResult, exp, worst: int = 5) -> list[Path]:
@@ -209,7 +249,3 @@ def write_outputs(out: Path, r: SweepResult, exp, worst: int = 5) -> list[Path]:
     paths += [out / f"sweep_case{r.case}_hist.png", out / f"sweep_case{r.case}_scatter.png"]
     return paths
 
-
-def check_supported(exp) -> None:
-    if exp.rig.friction_model != "smooth":
-        raise ConfigError("hil sweep: rig.friction_model must be 'smooth' (the batch simulator's model)")

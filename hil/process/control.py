@@ -30,10 +30,10 @@ from drivers.device import DISABLE, DeviceError, DeviceSet, DriveCommand, DriveS
 from hil.config import ExperimentConfig
 from runtime.realtime import wait_until
 from hil.process.supervisor import Supervisor
-from runtime.row import COLUMNS, row_of
+from runtime.row import COLUMNS, PHASES, TIMING_COLUMNS, row_of
 
-# Per-cycle timing columns (timing.csv); NaN where not measured.
-TIMING_COLUMNS = ("cycle", "wake_jitter_us", "compute_us", "latency_us")
+
+_POLL, _CHECK, _CONTROLLER, _COMMAND, _OBSERVE = (TIMING_COLUMNS.index(p) for p in PHASES)
 
 
 @dataclass(frozen=True)
@@ -80,6 +80,11 @@ class ControlProcess:
         self.k = -1                                 # last completed RUNNING cycle
         self.overruns = 0
         self.saturated = 0
+        self.held_cycles = 0                        # real time: cycles with no fresh encoder sample (command held)
+        self._stepped: tuple[int, float] | None = None   # (seq, t_sample) of the encoder sample last stepped on
+        self._out = None                            # the controller's last output
+        self._ref = None                            # and the reference it tracked
+        self._t_ref = 0.0                           # the time of that reference [s from cycle 0]
         self._sent: dict[int, tuple[float, int]] = {}   # command token -> (wall time sent, cycle)
         self._last_answered: int | None = None
         self._last_sent: int | None = None
@@ -134,18 +139,56 @@ class ControlProcess:
         return r
 
     # -- one RUNNING cycle -------------------------------------------------------
-    def _control(self, k: int, r) -> None:
-        dt = self.period
-        m = Measurement(r.crank_angle.value, r.sway_angle.value)
-        ref = self.traj.sample(k * dt)
-        out = self.ctrl.step(m, ref, dt)
+    def _control(self, k: int, r, now: float | None = None) -> None:
+        """Phases 3-5 of cycle k (runtime/row.py TIMING_UNITS), each timed into timing[k]. `now`: real
+        time, when the cycle woke (time.monotonic())."""
+        clock, tm = time.perf_counter, self.timing[k]
+        t0 = clock()
+        if now is None:
+            dt, self._t_ref = self.period, k * self.period
+        else:
+            dt = self._sample_interval(r.crank_angle)
+            # the reference at the time the cycle ran, not at k T: the catch-up cycles after a stall
+            # must not track a reference the stall left behind (three 60-80 ms stalls: +37 mm more
+            # overshoot on k T). Not on the samples' time either: a rig that cannot keep its clock
+            # (emulated, 5-10x slower) would slow the trajectory down with it.
+            self._t_ref = max(now - self.t_cycle0, 0.0)
+        if dt is None:                 # no fresh encoder sample: the last command again (zero-order hold)
+            out, ref = self._out, self._ref
+            self.held_cycles += 1
+        else:
+            ref = self._ref = self.traj.sample(self._t_ref)
+            out = self._out = self.ctrl.step(Measurement(r.crank_angle.value, r.sway_angle.value), ref, dt)
+        t1 = clock()
         self._command(DriveCommand(out.current_cmd, enable=True), k)
-        row = row_of(k * dt, out, ref)
+        t2 = clock()
+        row = row_of(k * self.period, out, ref)
         self.rows[k] = row
         self.saturated += out.saturated
         self.k = k
         if self.observer is not None:
             self.observer.on_cycle(k, row, out.saturated)
+        tm[_CONTROLLER], tm[_COMMAND], tm[_OBSERVE] = (t1 - t0) * 1e6, (t2 - t1) * 1e6, (clock() - t2) * 1e6
+
+    def _sample_interval(self, q) -> float | None:
+        """Real time: how long the plant ran between the encoder sample the controller last stepped on
+        and this one [s], or None when no new sample came. The controller's velocity estimate and its
+        filters advance by that time, not by the control period: after the host held this process up
+        for 50 ms, the first cycle sees 50 ms of travel at once, and the catch-up cycles that follow
+        read no new sample. Differencing those over 1 ms each read a velocity spike and then zero (a
+        4 ms stall at 0.1 m/s read -1.8 m/s, and the DOB sent the current to its 30 A limit)."""
+        prev, self._stepped = self._stepped, (q.seq, q.t_sample)
+        if prev is None:
+            return self.period
+        frames = q.seq - prev[0]
+        if frames <= 0:
+            self._stepped = prev
+            return None
+        if q.sync_driven:              # sampled when its SYNC went out: the SYNCs' own spacing
+            span = q.t_sample - prev[1]
+            if 0.0 < span < 1.0:
+                return span
+        return frames * q.period
 
     # -- phases ------------------------------------------------------------------
     def _discard_backlog(self) -> int:
@@ -253,6 +296,7 @@ class ControlProcess:
         for k in range(n + 1):
             t0 = clock()
             r = self._check(time.monotonic(), running=True)
+            self.timing[k, _CHECK] = (clock() - t0) * 1e6    # no poll phase: the answer wait polls (latency_us)
             self._control(k, r)
             self.timing[k, 2] = (clock() - t0) * 1e6
             self._wait_answer(self._last_sent)
@@ -288,9 +332,12 @@ class ControlProcess:
             timing[k, 1] = jit
             if jit > self.window_max_jitter_us:
                 self.window_max_jitter_us = jit
+            t_p = time.perf_counter()
             dev.poll(now)
+            t_c = time.perf_counter()
             r = self._check(now, running=True, late=now - deadline)
-            self._control(k, r)
+            timing[k, _POLL], timing[k, _CHECK] = (t_c - t_p) * 1e6, (time.perf_counter() - t_c) * 1e6
+            self._control(k, r, now)
             end = clock()
             timing[k, 2] = (end - now) * 1e6
             if end > deadline + period:
@@ -366,4 +413,7 @@ class ControlProcess:
                                           else round(float(self.timing[self.cycles, 1]), 2)),
             "latency_us": {"median": _pct(lat, 50), "p99": _pct(lat, 99), "max": _pct(lat, 100),
                            "measured": int(np.count_nonzero(~np.isnan(lat)))},
+            # where each cycle's compute time goes (runtime/row.py TIMING_UNITS)
+            "phases_us": {p: {"median": _pct(t[:, j], 50), "p99": _pct(t[:, j], 99)}
+                          for p, j in zip(PHASES, (_POLL, _CHECK, _CONTROLLER, _COMMAND, _OBSERVE))},
         }

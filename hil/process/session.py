@@ -28,11 +28,10 @@ from drivers.device import open_devices
 from hil.config import ExperimentConfig, to_dict, to_toml
 from hil.process.control import ControlProcess, ControlRunConfig
 from runtime.realtime import apply_realtime, background_thread, promote_helpers, restore_realtime
-from hil.process.control import TIMING_COLUMNS
 from runtime.recording import BusLog, CsvStream, TappedBus
 from hil.offline.simulate import metrics_of
 from hil.provenance import run_info, wall_clock_of
-from runtime.row import COL, COLUMNS
+from runtime.row import COL, COLUMNS, TIMING_COLUMNS
 from runtime.telemetry import Telemetry
 
 EXIT_OK, EXIT_INTERNAL, EXIT_CONFIG, EXIT_STOPPED = 0, 1, 2, 3
@@ -260,7 +259,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         "case": run.case, "result": reason, "complete": complete, "cycles": proc.cycles,
         "expected_cycles": exp.n_steps + 1, "timing": timing,
         **totals, "frames_ignored": dev["frames_ignored"], "send_errors": dev["send_errors"],
-        "saturated_cycles": proc.saturated, "bus_tx_dropped": getattr(bus, "tx_dropped", None),
+        "saturated_cycles": proc.saturated, "held_cycles": proc.held_cycles, "bus_tx_dropped": getattr(bus, "tx_dropped", None),
         "recv_errors": dev["recv_errors"], "last_recv_error": dev["last_recv_error"],
         "error_frames": dev["error_frames"], "bus_fault": dev["bus_fault"],
         "devices": {k: v for k, v in dev.items() if isinstance(v, dict)},

@@ -38,6 +38,7 @@ def test_unknown_interface_names_it():
         resolve(BusConfig("nosuchbus"))
 
 
+@pytest.mark.vcan
 def test_codec_over_a_real_bus(test_bus, bus_args):
     other = open_bus(bus_args[1])
     try:

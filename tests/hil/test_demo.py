@@ -4,9 +4,8 @@ import os
 import re
 import signal
 
-import pytest
-
 from tests.conftest import progress_time
+from tests.hil.process.test_control import clean_realtime_run
 
 SHORT = "[safety]\nsensor_timeout_periods = 250.0\n[trajectory]\nduration = 6.0\n"
 
@@ -29,19 +28,26 @@ def demo_dir(out_root):
 
 
 def test_demo_runs_a_case_prints_results_and_report_reproduces_them(start_process, bus_args, tmp_path):
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("timing is not meaningful under emulation")
     cfg = tmp_path / "short.toml"
     cfg.write_text(SHORT)
-    demo = start_process("demo", *bus_args[0], "--config", str(cfg), "--out", str(tmp_path / "runs"))
-    demo.p.wait(timeout=120)
-    out = demo.stop()
+
+    def once(tag):
+        demo = start_process("demo", *bus_args[0], "--config", str(cfg), "--out", str(tmp_path / tag))
+        demo.p.wait(timeout=120)
+        demo.stop()
+        found = list((tmp_path / tag).glob("*-demo/case5/result.json"))
+        assert found, demo.output
+        return demo, None, json.loads(found[0].read_text()), None
+
+    # a host that holds the loop up for 100s of ms can swing the load out of the camera's range:
+    # a true stop, of the host's making; another stop fails the test
+    tag, (demo, _, res, _) = clean_realtime_run(once)
+    out = demo.output
     assert demo.p.returncode == 0, out
     assert "Table II over the bus" in out and "wake-up jitter [us]" in out and "hil watch" in out
     assert "arrival window [5.4, 6] s" in out                  # the run's own window (6 s run), not nan
     assert all(gone(p) for p in pids(out))
-    case_dir = demo_dir(tmp_path / "runs") / "case5"
-    res = json.loads((case_dir / "result.json").read_text())
+    case_dir = demo_dir(tmp_path / tag) / "case5"
     assert res["complete"] and res["cycles"] == 6001
     rep = start_process("report", str(case_dir))
     rep.p.wait(timeout=60)
@@ -54,8 +60,6 @@ def test_demo_runs_a_case_prints_results_and_report_reproduces_them(start_proces
 
 
 def test_demo_ctrl_c_stops_both_processes_and_keeps_the_recording(start_process, bus_args, tmp_path):
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("timing is not meaningful under emulation")
     cfg = tmp_path / "short.toml"
     cfg.write_text(SHORT)
     demo = start_process("demo", *bus_args[0], "--config", str(cfg), "--out", str(tmp_path / "runs"))

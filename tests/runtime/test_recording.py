@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from controller.errors import ConfigError
-from hil.process.control import TIMING_COLUMNS
+from runtime.row import TIMING_COLUMNS
 from runtime.recording import BusLog, CsvStream, TappedBus
 from hil.offline.report import read_csv
 from hil.process.session import make_run_dir
@@ -149,7 +149,7 @@ def test_a_killed_control_process_loses_no_completed_row_and_no_frame(tmp_path):
     """kill -9 of the process that owns the recording: its writers write out everything it had stored."""
     code = f"""
 import os, signal, time, can, numpy as np
-from hil.process.control import TIMING_COLUMNS
+from runtime.row import TIMING_COLUMNS
 from runtime.recording import BusLog, CsvStream
 from runtime.row import COLUMNS
 from tests.runtime.test_recording import FakeProc

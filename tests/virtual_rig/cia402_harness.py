@@ -59,6 +59,9 @@ class FakeRig:
     def apply(self, command) -> None:
         command()
 
+    def arrival(self, msg, t: float) -> float:
+        return t                     # frames reach the node at once here
+
 
 class Harness:
     """The drive node on a bus a controller (or a test) can open: frames sent on `bus` reach the node

@@ -164,7 +164,7 @@ def test_start_up_reads_the_scaling_configures_the_watchdog_and_the_drive_applie
     d = start(h, exp)
     node = h.node
     assert d.rated_torque == pytest.approx(1.236) and d.mode is p402.Mode.CYCLIC_SYNC_TORQUE
-    assert node._u(0x1016, 1) == 127 << 16 | 90 and node._u(0x6007) == 3 and node._u(0x605A) == 2
+    assert node._u(0x1016, 1) == 127 << 16 | 125 and node._u(0x6007) == 3 and node._u(0x605A) == 2
     assert d.mapping["TxPDO1_node1"] == ["0x6041:0/16", "0x6064:0/32", "0x6078:0/16"]
     assert d.mapping["RxPDO1_node1"] == ["0x6040:0/16", "0x6071:0/16"]
     assert node.nmt == "OPERATIONAL"

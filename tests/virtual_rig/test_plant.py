@@ -5,6 +5,7 @@ import pytest
 
 from controller.errors import ConfigError
 from virtual_rig.plant import CranePlant, DisturbanceConfig, RigParams
+from virtual_rig.scenarios import scenario_overrides
 
 LOSSLESS = dict(trolley_damping=0.0, coulomb_friction=0.0, sway_damping=0.0, motor_damping=0.0)
 
@@ -128,26 +129,115 @@ def test_below_the_breakaway_force_the_trolley_does_not_creep_at_all():
     assert above.trolley_position > 0.3 + 1e-4 and not above.state.stuck
 
 
+def test_the_default_rail_holds_90_percent_of_its_breakaway_force_without_creeping():
+    # the `paper` rig's rail (Stribeck stick-slip, F_s = 10 N): 9 N on the trolley for 10 s moves it
+    # less than 0.1 mm (Karnopp's stick: not at all), where the smooth rail creeps (test below)
+    rp = RigParams(**scenario_overrides("paper")["rig"], initial_position=0.8)
+    assert rp.friction_model == "stick_slip"
+    p = CranePlant(rp)
+    x0 = p.trolley_position
+    i = 0.9 * rp.static_friction * p.linkage.jacobian(p.state.q) / (rp.gear_ratio * rp.torque_constant)
+    for _ in range(10000):
+        p.step(i, 1e-3)
+    assert abs(p.trolley_position - x0) < 1e-4 and p.state.q_dot == 0.0
+
+
 def test_a_sliding_trolley_stops_as_coulomb_says_and_then_stays_still():
-    # Coulomb only (F_s = F_c), no viscous losses, a light load: decelerates at F_c / m_eff,
-    # m_eff = J_m N^2 / J^2 + m_x + m (the motor's inertia reflected through the linkage)
+    # Coulomb only (F_s = F_c), no viscous losses, a light load: the friction's work F_c d takes all of
+    # the kinetic energy 1/2 (J_m N^2 + (m_x + m) J^2) q_dot^2, so it stops after d = KE / F_c exactly
+    # (whatever J(q) does on the way); the time is about m_eff v0 / F_c, m_eff = J_m N^2 / J^2 + m_x + m
+    # (the motor's inertia reflected through the linkage: 5 % of the distance, which 1e-5 resolves)
     rp = RigParams(**{**LOSSLESS, **STICK, "static_friction": 6.0}, load_mass=1e-6, initial_position=0.8)
     p = CranePlant(rp)
     v0 = 0.2
     J = p.linkage.jacobian(p.state.q)
     p.state.q_dot, p.state.stuck = v0 / J, False
     m_eff = rp.motor_inertia * rp.gear_ratio ** 2 / J ** 2 + rp.trolley_mass + rp.load_mass
+    kinetic = 0.5 * m_eff * v0 ** 2
     k = 0
     while p.state.q_dot != 0.0:
         p.step(0.0, 1e-3)
         k += 1
         assert k < 2000
     assert k * 1e-3 == pytest.approx(m_eff * v0 / rp.coulomb_friction, rel=0.03)
-    assert p.trolley_position - 0.8 == pytest.approx(m_eff * v0 ** 2 / (2 * rp.coulomb_friction), rel=0.05)
+    assert p.trolley_position - 0.8 == pytest.approx(kinetic / rp.coulomb_friction, rel=1e-5)
     q_rest = p.state.q
     for _ in range(2000):
         p.step(0.0, 1e-3)
         assert p.state.q == q_rest and p.state.q_dot == 0.0
+
+
+def _stick_slip_cycles(physics_dt: float, seconds: float = 6.0) -> tuple[CranePlant, float, list[float]]:
+    """A lossless rail but for its stick-slip friction, a load swinging 0.2 rad and a 1 Hz current
+    just above breakaway: the trolley slides, stops and sticks with the load swinging, breaks away
+    again. Returns the audited plant, its initial energy and the sway rate at each stop."""
+    p = CranePlant(RigParams(**{**LOSSLESS, **STICK}, initial_sway=0.2, initial_position=0.8,
+                             physics_dt=physics_dt), audit=True)
+    e0, stops, was_stuck = p.energy(), [], p.state.stuck
+    for k in range(int(seconds * 1000)):
+        p.step(7.5 * math.sin(2 * math.pi * k * 1e-3), 1e-3)
+        if p.state.stuck and not was_stuck:
+            stops.append(p.state.theta_dot)
+        was_stuck = p.state.stuck
+    return p, e0, stops
+
+
+def test_stick_slip_with_a_swinging_load_balances_energy_at_the_integrators_order():
+    # energy now = energy at the start + the work of the motor and the rail's friction (integrated
+    # alongside) - impacts. A stop that kept the friction's direction past zero velocity, zeroed the
+    # velocity at the end of a sub-step or dropped the load's momentum breaks the balance at first order.
+    residual, end = {}, {}
+    for h in (1e-3, 5e-4, 2.5e-4):
+        p, e0, stops = _stick_slip_cycles(h)
+        assert len(stops) >= 8 and sum(abs(w) > 0.1 for w in stops) >= 3   # it sticks with the load swinging
+        assert p.state.impact_loss < 1e-12                                 # stops located, not struck
+        residual[h] = p.energy() - e0 - p.state.work + p.state.impact_loss
+        end[h] = (p.state.q, p.state.theta)
+    assert abs(residual[1e-3]) < 1e-5 * abs(p.state.work) + 1e-6
+    for h in (1e-3, 5e-4):                                                 # RK4: error ~ h^4, 16x per halving
+        assert abs(residual[h]) > 8 * abs(residual[h / 2])
+    ref = _stick_slip_cycles(1.25e-4)[0].state
+    err = {h: abs(end[h][0] - ref.q) + abs(end[h][1] - ref.theta) for h in end}
+    assert err[1e-3] > 8 * err[5e-4] > 64 * err[2.5e-4]                    # and so does the motion itself
+
+
+def test_a_trolley_halted_at_once_leaves_its_load_moving_at_the_trolleys_speed():
+    # an impulse on the trolley alone (the brake here) cannot change the load's momentum: the trolley
+    # at v and the load hanging still, the load goes on at v, so it swings with theta_dot = v / l
+    rp = RigParams(**LOSSLESS, initial_position=0.8)
+    p = CranePlant(rp)
+    v = 0.3
+    p.state.q_dot = v / p.linkage.jacobian(p.state.q)
+    p.step(0.0, 1e-6, brake=True)
+    assert p.state.theta_dot == pytest.approx(v / rp.rope_length, rel=1e-4)
+    assert p.state.q_dot == 0.0
+
+
+@pytest.mark.parametrize("margin", [2.0, 3.0])
+def test_a_stuck_trolley_breaks_away_when_its_swinging_load_pulls_it_past_the_breakaway_force(margin):
+    # stuck, the trolley feels the drive's force N K_t I / J and the rope's pull T sin(theta), T = m (g
+    # cos(theta) + l theta_dot^2) (the fixed-pivot pendulum's tension); it must stay exactly still
+    # while they sum below F_s and break away in the step their sum passes F_s. The load's peak pull
+    # at 0.25 rad is 2.3 N: a margin of 2 N below F_s breaks away, 3 N never does.
+    rp = RigParams(**{**LOSSLESS, **STICK}, initial_sway=-0.25, initial_position=0.8)
+    p = CranePlant(rp)
+    q0 = p.state.q
+    force = rp.static_friction - margin
+    current = force * p.linkage.jacobian(q0) / (rp.gear_ratio * rp.torque_constant)
+    m, g, l = rp.load_mass, rp.gravity, rp.rope_length
+
+    def pull():
+        th, thd = p.state.theta, p.state.theta_dot
+        return force + m * (g * math.cos(th) + l * thd ** 2) * math.sin(th)
+    for k in range(3000):
+        before = pull()
+        p.step(current, 1e-3)
+        if not p.state.stuck:                                     # broke away inside this step ...
+            assert before <= rp.static_friction < pull() and p.state.q > q0, k
+            assert margin == 2.0
+            return
+        assert p.state.q == q0 and pull() <= rp.static_friction * (1 + 1e-9), k   # ... and not before
+    assert margin == 3.0
 
 
 def test_a_load_swinging_on_a_stuck_trolley_has_the_fixed_pivot_period():

@@ -53,6 +53,7 @@ def test_lockstep_moves_trolley_and_pendulum_and_is_repeatable(start_process, bu
     assert a == b                                      # bit-for-bit across two runs
 
 
+@pytest.mark.vcan
 def test_watchdog_trips_and_latches_until_fault_reset(start_process, bus_args, test_bus):
     # Under emulation (the VM lane) this test's own 1 kHz sender is too slow for a 20 ms watchdog.
     wd = 0.200 if bus_args[0][1] == "socketcan" else 0.020
@@ -88,6 +89,7 @@ def test_watchdog_trips_and_latches_until_fault_reset(start_process, bus_args, t
     assert rig.p.returncode == 0
 
 
+@pytest.mark.vcan
 def test_quick_stop_disables_at_once(start_process, bus_args, test_bus):
     rig = start_rig(start_process, bus_args, "--lockstep")
     link = RawLink(test_bus)
@@ -102,6 +104,7 @@ def test_quick_stop_disables_at_once(start_process, bus_args, test_bus):
     rig.stop()
 
 
+@pytest.mark.vcan
 def test_junk_flood_does_not_stop_the_rig_serving_a_valid_controller(start_process, bus_args, test_bus):
     import random
     rig = start_rig(start_process, bus_args, "--lockstep")
@@ -127,8 +130,6 @@ def test_junk_flood_does_not_stop_the_rig_serving_a_valid_controller(start_proce
 
 
 def test_realtime_encoder_rate_within_one_percent(start_process, bus_args, test_bus):
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("timing is not meaningful under emulation")
     rig = start_rig(start_process, bus_args, "--duration", "10")
     rig.p.wait(timeout=60)
     rig.stop()
@@ -161,8 +162,6 @@ def test_rig_memory_stays_flat_over_a_long_lockstep_run(start_process, bus_args,
     """60 000 plant steps (a minute of rig time) as fast as the bus allows: the rig's memory after
     10 000 steps and after 60 000 is the same within 1 MB (its per-step cost list once grew by
     ~36 bytes a step, 1.8 MB over this run)."""
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("a minute of steps is too slow under emulation; the memory does not depend on the bus")
     rig = start_rig(start_process, bus_args, "--lockstep", "--scenario", "nominal", "--no-telemetry")
     link = RawLink(test_bus)
     first_contact(link)
@@ -182,8 +181,6 @@ def test_rig_memory_stays_flat_over_a_long_lockstep_run(start_process, bus_args,
 def test_a_backlog_of_syncs_does_not_silence_a_camera_on_its_own_clock(start_process, bus_args, test_bus, tmp_path):
     """A real camera's clock and a real drive's heartbeat do not wait for a busy node's receive
     queue: the rig under a SYNC flood (more than it can answer) keeps the camera near its rate."""
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("under emulation this test's sender (550 SYNC/s measured) cannot outrun the rig")
     from tests.hil.process.test_lab_rig import LAB_TEXT
     cfg = tmp_path / "lab.toml"
     cfg.write_text(LAB_TEXT)

@@ -8,6 +8,7 @@ import can
 import pytest
 
 from hil.config import load_config
+from virtual_rig.nodes import DbcPsdNode
 from virtual_rig.process import RigProcess, RigRunConfig
 
 LAB = Path(__file__).resolve().parents[2] / "examples" / "lab.toml"
@@ -77,7 +78,7 @@ def test_a_sync_with_no_or_an_implausible_timestamp_is_taken_when_it_is_read(swi
     t = rig._t_plant + 0.004
     for ts in (0.0, float("nan"), time.time() + 5.0, time.time() - 5.0):
         msg = can.Message(arbitration_id=rig.sync_id, data=b"", is_extended_id=False, timestamp=ts)
-        assert rig._came_at(msg, t) == t, ts
+        assert rig.arrival(msg, t) == t, ts
 
 
 def test_a_rig_nobody_enabled_keeps_its_plant_at_rest_in_real_time():
@@ -96,3 +97,48 @@ def test_a_rig_nobody_enabled_keeps_its_plant_at_rest_in_real_time():
     assert summary["encoder_frames"] >= 100      # its loop ran, sending ENCODER frames at 1 kHz
     assert rig.steps == 0 and rig.plant.state.t == 0.0
     assert rig.plant.state.theta == math.radians(2.0) and rig.plant.trolley_position == x0
+
+
+class _Recording(_Quiet):
+    """Keeps every frame sent, delivers none."""
+
+    def __init__(self):
+        super().__init__()
+        self.sent: list[can.Message] = []
+
+    def send(self, msg, timeout=None):
+        self.sent.append(msg)
+
+
+def test_a_camera_on_its_own_clock_sends_every_period_of_a_rig_stall_each_with_its_own_motion():
+    """A real camera on its own clock does not stop when the rig's host does: after a 30 ms stall
+    the emulated one sends the 30 samples it owes, counters in order, each with one period's
+    motion. (One frame carrying the stall's motion was a false plausibility stop: "PSD_ANGLE
+    jump of 0.587 deg in 1 frame(s)", seen in a host-lane run.)"""
+    theta0 = math.radians(2.0)
+    exp = load_config(LAB, {"rig": {"initial_sway": theta0}}).rig_process()
+    bus = _Recording()
+    rig = RigProcess(exp, RigRunConfig(), bus)
+    cam = next(n for n in rig.nodes if isinstance(n, DbcPsdNode))
+    assert cam.own_clock and cam.period == pytest.approx(0.001) and rig._period == pytest.approx(0.001)
+    t0 = time.monotonic()
+    rig.t_enable = rig._t_plant = t0
+    for k in range(1, 401):                     # a quarter swing: the load at its fastest
+        rig._advance_to(t0 + k * 0.001)
+    bus.sent.clear()
+    for k in list(range(401, 421)) + [450] + list(range(451, 461)):     # held up from 420 to 450 ms
+        rig._advance_to(t0 + k * 0.001)
+    bus.shutdown()
+    m = cam.map
+    frames = [bytes(f.data) for f in bus.sent if f.arbitration_id == m.can_id
+              and (m.mux is None or m.mux.raw(bytes(f.data)) in m.mux_ids)]
+    assert 58 <= len(frames) <= 61, len(frames)
+    wrap = 1 << m.counter.length
+    counters = [m.counter.raw(d) for d in frames]
+    assert all((b - a) % wrap == 1 for a, b in zip(counters, counters[1:])), counters
+    # a free swing moves at most theta0 sqrt(g / l) (the trolley is on its brake): per period, plus
+    # the camera's quantisation; the stall's 30 ms of motion in one frame would be ~30 times that
+    angles = [m.sway_of(d) for d in frames]
+    step = theta0 * math.sqrt(9.81 / exp.rig.rope_length) * 0.001
+    assert max(abs(b - a) for a, b in zip(angles, angles[1:])) < 1.5 * step + 2 * exp.psd.resolution
+    assert abs(angles[-1] - angles[0]) > 10 * step            # and it did swing meanwhile

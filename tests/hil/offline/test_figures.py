@@ -43,14 +43,40 @@ def test_a_safety_stop_is_marked_where_it_happened(runs):
 def test_the_comparison_keeps_cases_4_and_5_readable_beside_a_failing_case_1(runs):
     cfg, d = runs
     fig = figure_compare(d, cfg, (10.0, 15.0))
-    err, sway = fig.axes[0], fig.axes[1]
+    err, sway = fig.axes[2], fig.axes[3]
     assert err.get_yscale() == "symlog" and sway.get_yscale() == "symlog"
     # case 1's error is hundreds of mm, case 5's below one: on a symlog axis both span visible height
     lo, hi = err.get_ylim()
     e1 = np.abs(d[1]["position_error"]).max() * 1e3
     e5 = np.abs(d[5]["position_error"][d[5]["time"] > 10]).max() * 1e3
     assert e1 > 100 and e5 < 1 and max(-lo, hi) >= e1
-    assert len(fig.axes) == 2 + 3                                      # one current panel per case
+    assert len(fig.axes) == 4 + 3                                      # trajectory, sway ref, error, sway, currents
+
+
+def test_the_comparison_draws_the_trajectory_of_figs_4_to_7(runs):
+    cfg, d = runs
+    fig = figure_compare(d, cfg, (10.0, 15.0))
+    tr = cfg.trajectory
+    pos, vel, acc = (line.get_ydata() for line in fig.axes[0].lines[:3])
+    assert pos[0] == pytest.approx(tr.start_position) and pos[-1] == pytest.approx(tr.end_position)
+    assert max(vel) == pytest.approx(tr.v_max, rel=1e-3)
+    assert max(acc) == pytest.approx(tr.v_max / tr.t_ramp_up, rel=1e-3)    # the LSPB's ramp
+    ref = fig.axes[1].lines[0].get_ydata()
+    assert 1.0 < max(np.abs(ref)) < 5.0                                # eq. (2)'s sway reference, degrees
+
+
+def test_the_comparison_has_no_overlapping_tick_labels_and_a_legible_legend(runs):
+    cfg, d = runs
+    fig = figure_compare(d, cfg, (10.0, 15.0))
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    for a in fig.axes:
+        boxes = sorted((lab.get_window_extent(r) for lab in a.get_yticklabels() if lab.get_text()), key=lambda b: b.y0)
+        for lower, upper in zip(boxes, boxes[1:]):
+            assert lower.y1 <= upper.y0 + 0.5, (a.get_ylabel(), [lab.get_text() for lab in a.get_yticklabels()])
+    legend = fig.legends[0]
+    assert {t.get_text() for t in legend.get_texts()} == {"case 1", "case 4", "case 5"}
+    assert min(t.get_fontsize() for t in legend.get_texts()) >= 9
 
 
 def test_overlay_and_files(runs, tmp_path):

@@ -19,7 +19,7 @@ from drivers.protocol_v1.codec import Codec, DriveFlags, EncoderStatus
 from hil.offline.report import read_csv
 from tests.conftest import progress_time
 from tests.hil.process.test_control import (PROTO, RIG_WATCHDOG, TOLERANT, check_recording_complete, disable_commands_at_end,
-                                    load_run, realtime_only, run_pair, write)
+                                    load_run, run_pair, write)
 
 ENABLE = int(DriveFlags.ENABLE)
 
@@ -63,7 +63,6 @@ def test_a_spoofer_taking_the_next_counter_cannot_lock_out_the_stop(start_proces
     """Attack: a node takes the next rolling counter (issue 9.3). Expected: the controller sees a
     second sender and stops, its QUICK_STOP is honoured whatever its counter, the rig latches
     COUNTER_CONFLICT, and the drive is off within a few ms of the first spoofed frame."""
-    realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
     spoofer = Spoofer(bus_args[1])          # on the bus first, listening; it attacks from t = 1 s
     spoofer.start()
@@ -145,7 +144,6 @@ def test_junk_datagrams_and_unpackable_frames_crash_neither_process(start_proces
 def test_fault_reset_recovers_a_latched_fault_in_real_time(start_process, bus_args, tmp_path):
     """A FAULT latched by one run is cleared by `hil control --fault-reset` in the next (issue 9.7),
     and refused without it."""
-    realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT + "[trajectory]\nduration = 6.0\n")
     # early, so the trolley has hardly moved when the next run starts from where it stopped
     rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG, "--inject-fault-at", "0.1")
@@ -165,7 +163,6 @@ def test_fault_reset_recovers_a_latched_fault_in_real_time(start_process, bus_ar
 
 
 def test_kill_9_keeps_the_csv_rows_up_to_the_last_quarter_second(start_process, bus_args, tmp_path):
-    realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
     rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "k"), "--config", cfg)
@@ -259,8 +256,6 @@ def test_disk_full_mid_run_stops_safely_and_keeps_readable_files_and_the_result(
 def test_bus_log_replays_into_a_rig_without_one_stale_counter(start_process, bus_args, tmp_path):
     """bus.log holds each DRIVE_CMD once, in order: replayed with can.player into a fresh rig, every
     DRIVE_CMD is accepted (the issue saw 15 001 stale-counter rejections)."""
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("bus.log's content does not depend on the bus, and two 6 s runs are too slow under emulation")
     cfg = write(tmp_path, "short.toml", "[trajectory]\nduration = 6.0\n")
     ctl, rig = run_pair(start_process, bus_args, tmp_path, "rec", config=cfg)
     assert ctl.p.returncode == 0, ctl.output
@@ -299,8 +294,6 @@ def test_bus_log_replays_into_a_rig_without_one_stale_counter(start_process, bus
 def test_bus_off_mid_run_stops_safely_with_the_recording_complete(start_process, bus_args, tmp_path):
     """A bus-off error frame (what a SocketCAN controller reports when it leaves the bus) arrives 1 s
     into a lockstep run: the controller stops, names it, disables, and every cycle is recorded."""
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("user space cannot inject a controller's error frame on vcan; the host bus carries it")
     node = open_bus(bus_args[1])                     # on the bus before the processes: they connect to it
     rig = start_process("rig", *bus_args[0], "--lockstep")
     ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(tmp_path / "r"))

@@ -50,10 +50,6 @@ class Sniffer:
         return self.frames
 
 
-# what a stalled process looks like to the supervisor
-TIMING_WORDS = ("silent", "out of sequence", "no answer to SYNC", "heartbeat")
-
-
 @pytest.mark.parametrize("profile", ["protocol_v1", "lab"])
 def test_dry_run_shows_the_rig_and_never_enables_the_drive(start_process, bus_args, tmp_path, profile):
     cfg = write(tmp_path, "c.toml", (SLOW_OK if profile == "lab" else "") + "\n" + TOLERANT)
@@ -68,14 +64,8 @@ def test_dry_run_shows_the_rig_and_never_enables_the_drive(start_process, bus_ar
     frames = sniff.close()
     lines = [s for s in ctl.lines if s.startswith("dry-run t=")]
     verdicts = {s.split("supervisor: ", 1)[1] for s in lines}
-    if bus_args[0][1] == "socketcan" and ctl.p.returncode == 3:
-        # under emulation a process can stall past the sensor timeout: the dry run must then say so,
-        # and nothing else may be wrong
-        assert all(v in ("ok", "waiting for samples") or any(w in v for w in TIMING_WORDS) for v in verdicts), verdicts
-        assert "the supervisor objected in" in ctl.output, ctl.output
-    else:
-        assert ctl.p.returncode == 0 and lines and "objected" not in ctl.output, ctl.output
-        assert "supervisor: ok" in lines[-1]
+    assert ctl.p.returncode == 0 and lines and "objected" not in ctl.output, (verdicts, ctl.output)
+    assert "supervisor: ok" in lines[-1]
     last = lines[-1]
     x = float(re.search(r"trolley_position (\S+) m", last).group(1))
     assert abs(x - 0.3) < 1e-3                                # the rig's initial position, through eq. (12)
@@ -94,6 +84,7 @@ def test_dry_run_shows_the_rig_and_never_enables_the_drive(start_process, bus_ar
     print(f"FIGURE dry run {profile}: {len(lines)} lines, last: {last}")
 
 
+@pytest.mark.vcan
 def test_scan_lists_the_lab_rig_without_sending(start_process, bus_args, tmp_path):
     cfg = write(tmp_path, "c.toml", SLOW_OK)
     rig = start_process("rig", *bus_args[0], "--config", cfg, "--no-telemetry")
@@ -117,8 +108,7 @@ def test_scan_lists_the_lab_rig_without_sending(start_process, bus_args, tmp_pat
 def test_a_dry_run_started_beside_a_live_run_refuses_and_the_run_goes_on(start_process, bus_args, tmp_path):
     """It used to bring the drive up (NMT pre-operational, SDO), which took the live run's drive over:
     "left OPERATIONAL", the drive keeping torque ~47 ms (issue 18.7)."""
-    duration = 10.0 if bus_args[0][1] == "socketcan" else 40.0     # (the dry run takes a minute to start under emulation)
-    cfg = write(tmp_path, "c.toml", SLOW_OK + f"\n[trajectory]\nduration = {duration}\n")
+    cfg = write(tmp_path, "c.toml", SLOW_OK + "\n[trajectory]\nduration = 40.0\n")
     rig = start_process("rig", *bus_args[0], "--lockstep", "--config", cfg, "--no-telemetry")
     live = start_process("control", *bus_args[0], "--lockstep", "--config", cfg, "--case", "5", "--no-telemetry",
                          "--run-dir", str(tmp_path / "live"))

@@ -13,7 +13,8 @@ from tests.hil.process.test_lab_rig import lab
 
 
 @pytest.mark.parametrize("cid, data, words", [
-    (0x000, b"\x80\x01", "an NMT command from another node on the bus: 000#8001"),        # node 1 to PRE-OPERATIONAL
+    pytest.param(0x000, b"\x80\x01", "an NMT command from another node on the bus: 000#8001",   # node 1 to PRE-OP
+                 marks=pytest.mark.vcan),      # (the detection does not depend on the bus: one attack in the VM lane)
     (0x000, b"\x02\x00", "an NMT command from another node on the bus: 000#0200"),        # every node to STOPPED
     (0x601, bytes.fromhex("2375600000e09304"), "an SDO request to CiA 402 drive node 1 from another node on the bus: "
                                                "601#2375600000E09304"),              # 0x6075 = 300 A
@@ -23,8 +24,6 @@ from tests.hil.process.test_lab_rig import lab
 ])
 def test_a_frame_only_the_master_may_send_stops_the_run_and_is_recorded(start_process, bus_args, tmp_path, cid, data,
                                                                       words):
-    if bus_args[0][1] == "socketcan" and data != b"\x80\x01":
-        pytest.skip("the detection does not depend on the bus: under emulation (minutes a run) one attack runs")
     cfg = lab(tmp_path, extra=short_if_emulated(bus_args))
     attacker = open_bus(bus_args[1])
     try:

@@ -2,6 +2,7 @@
 and every safety stop triggered for real. The recording is checked from the run folder."""
 import datetime
 import json
+import re
 import shutil
 import signal
 import time
@@ -15,6 +16,7 @@ from drivers.protocol_v1.codec import DriveFlags, ProtocolConfig
 from hil.config import load_config
 from hil.offline.report import read_csv
 from hil.offline.simulate import run_offline
+from runtime.row import PHASES
 from tests.conftest import progress_time
 
 PROTO = ProtocolConfig()
@@ -25,15 +27,25 @@ PROTO = ProtocolConfig()
 TIMEOUT_PERIODS = 250   # 250 ms: a loaded 2-core CI host starved a process for 101 ms (the default is 5 periods)
 TOLERANT = f"[safety]\nsensor_timeout_periods = {TIMEOUT_PERIODS}.0\n"
 RIG_WATCHDOG = ("--watchdog-ms", "300")
+# Real time against lockstep, the arrival sway: on `paper`'s sticking rail a late correction leaves
+# the load swinging about a stuck trolley (below breakaway the anti-sway terms cannot move it), so
+# the sway follows the host. CiA 402, case 5: quiet host 0.019-0.031 deg, one busy process
+# 0.042-0.047, once in CI 0.100 (offline 0.022); with the anti-sway term off it is 3.9 deg.
+SWAY_TOLERANCE_DEG = 0.15
+STALL_LIMIT_MS = 60.0     # host_starvation
 
 
-def host_starvation(res, limit_ms: float = 40.0) -> str | None:
+def host_starvation(res, limit_ms: float = STALL_LIMIT_MS) -> str | None:
     """Why this real-time run measured the host rather than the controller, else None. A loop the
     host stopped for tens of ms (measured: 107 ms once in a CI run on this 2-core host) applies one
     command for that long, and a rig starved past the sensor timeout is rightly stopped as silent.
-    40 ms: on a host whose bare SCHED_FIFO sleep loop alone misses 4 % of its 1 ms wake-ups
-    (Dec 2026), protocol v1 runs stalled 8-32 ms still matched lockstep within 0.5 mm; five in a
-    row stalled 29-64 ms."""
+    STALL_LIMIT_MS: this kernel's fair server gives busy normal processes up to 50 ms a second on a
+    CPU that real-time tasks keep busy, so a FIFO loop on a busy host is held up that long by design
+    (a CI run stalled 42-62 ms in five attempts in a row). The loop copes with it: it steps on the
+    time its samples span (test_realtime_a_controller_the_host_holds_up_...: three 60-80 ms stalls
+    at cruise speed, 0.7 mm off offline on a quieter host). What a stall still does is the plant's: a command held
+    while the trolley is slow can slow it on the sticking rail (80 ms at 1.5 s: 18 A held where
+    offline sent 22 A, the trolley at 0.03 m/s against 0.1, 8 mm more overshoot)."""
     worst = (res["timing"]["wake_jitter_us"]["max"] or 0.0) / 1e3
     if worst > limit_ms:
         return f"the host stalled the control loop for {worst:.0f} ms ({res['timing']['overruns']} overruns)"
@@ -42,7 +54,7 @@ def host_starvation(res, limit_ms: float = 40.0) -> str | None:
     return None
 
 
-def clean_realtime_run(run_once, attempts: int = 5, limit_ms: float = 40.0, pause_s: float = 5.0):
+def clean_realtime_run(run_once, attempts: int = 5, limit_ms: float = STALL_LIMIT_MS, pause_s: float = 5.0):
     """`run_once(tag)` -> (ctl, rig, res, data), repeated until the host leaves a run alone; returns
     the tag and what `run_once` gave. Fails when none of `attempts` is clean. Any other stop is the
     test's to judge, never a retry. (A CI run saw three stalled runs in a row, 22-65 ms, within a
@@ -60,19 +72,17 @@ def clean_realtime_run(run_once, attempts: int = 5, limit_ms: float = 40.0, paus
     pytest.fail(f"no clean real-time run in {attempts} attempts on this host: " + "; ".join(seen))
 
 
-def realtime_only(bus_args):
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("timing is not meaningful under emulation")
-
-
 def emulated(bus_args) -> bool:
     return bus_args[0][1] == "socketcan"
 
 
+# Under emulation a lockstep step costs ~40 ms: a shorter, quicker move (0.32 m in 1.6 s, then 0.4 s
+# of arrival) proves bit-identity there just as well. Table II needs the whole 15 s experiment: the host lane.
+SHORT_MOVE = ("[trajectory]\nt0 = 0.2\nt_ramp_up = 0.6\nt_cruise = 0.2\nt_ramp_down = 0.6\nduration = 2.0\n")
+
+
 def short_if_emulated(bus_args) -> str:
-    """Under emulation a 15 s lockstep run costs minutes; 6 s (the move and a little of the arrival)
-    prove bit-identity there just as well. Table II needs the whole 15 s experiment: the host lane."""
-    return "[trajectory]\nduration = 6.0\n" if emulated(bus_args) else ""
+    return SHORT_MOVE if emulated(bus_args) else ""
 
 
 def write(tmp_path, name, text):
@@ -136,6 +146,7 @@ def check_provenance(run_dir, res):
     assert start <= cycle0 <= written          # (lockstep runs faster than its own time axis)
 
 
+@pytest.mark.vcan
 def test_lockstep_case5_reproduces_the_offline_simulator_exactly_and_repeatably(start_process, bus_args, tmp_path):
     cfg = write(tmp_path, "c.toml", short_if_emulated(bus_args))
     ctl, _ = run_pair(start_process, bus_args, tmp_path, "a", config=cfg)
@@ -159,6 +170,7 @@ def test_lockstep_case5_reproduces_the_offline_simulator_exactly_and_repeatably(
     assert res_b["metrics"] == res_a["metrics"]
 
 
+@pytest.mark.vcan
 def test_lockstep_stops_and_keeps_the_recording_when_the_rig_dies(start_process, bus_args, tmp_path):
     cfg = write(tmp_path, "long.toml", "[trajectory]\nduration = 600.0\n[safety]\nlockstep_timeout_s = 3.0\n")
     rig = start_process("rig", *bus_args[0], "--lockstep")
@@ -200,7 +212,6 @@ def test_lockstep_soft_limit_stops_before_the_trolley_passes_it(start_process, b
 # --- real time -----------------------------------------------------------------
 
 def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_process, bus_args, tmp_path):
-    realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
 
     def once(tag):
@@ -218,7 +229,7 @@ def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_
     # changes in the paper's figures (docs/performance.md gives the measured differences).
     assert m["max_overshoot"] == pytest.approx(off.max_overshoot, abs=0.005)
     assert m["steady_state_error"] == pytest.approx(off.steady_state_error, abs=0.002)
-    assert m["sway_peak_to_peak"] == pytest.approx(off.sway_peak_to_peak, abs=0.05)
+    assert m["sway_peak_to_peak"] == pytest.approx(off.sway_peak_to_peak, abs=SWAY_TOLERANCE_DEG)
     # the current command never exceeds the drive's 30 A; every cycle at the limit is counted
     limit = load_config().controller.current_limit
     assert np.abs(data["current_cmd"]).max() <= limit
@@ -231,8 +242,52 @@ def test_realtime_case5_full_experiment_matches_lockstep_within_tolerance(start_
     assert t["latency_us"]["measured"] > 0.4 * res["cycles"]
     timing = read_csv(run_dir / "timing.csv")
     assert np.count_nonzero(~np.isnan(timing["wake_jitter_us"])) == 15001
+    # every cycle's five phases are measured, and they are parts of its compute time
+    phases = np.column_stack([timing[p] for p in PHASES])
+    assert not np.isnan(phases).any() and (phases >= 0).all()
+    assert (phases.sum(axis=1) <= timing["compute_us"] + 1.0).all()
+    assert set(t["phases_us"]) == set(PHASES) and t["phases_us"]["controller_us"]["median"] > 0
     disable_commands_at_end(check_recording_complete(run_dir, res, data))
     assert rig.summary()["last_command_flags"] == 0
+
+
+def test_realtime_a_controller_the_host_holds_up_mid_travel_steps_on_the_time_its_samples_span(
+        start_process, bus_args, tmp_path):
+    """SIGSTOP the controller for 60 ms three times during the travel, as a busy host's fair server
+    does (up to 50 ms a second on this kernel): the rig runs on, and the controller wakes to 60 ms of
+    travel in one sample and then catch-up cycles with no new one. Its velocity estimate and filters
+    must advance by the time its samples span (a held command while none comes). Differencing over
+    the control period instead read up to 50-60x the trolley's speed after each stall and drove the
+    current to its limit. (How far the run then ends from offline depends on the host as well as on
+    the stalls: -11.4 to -29 mm measured against -10.7; the tracking tolerances are the clean
+    real-time run's, above.)"""
+    cfg = write(tmp_path, "rt.toml", TOLERANT)
+    rig = start_process("rig", *bus_args[0], *RIG_WATCHDOG)
+    ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "held"), "--config", cfg)
+    # at about 2.8, 3.15 and 3.5 s, at cruise speed: at low speed the sticking rail holds a trolley
+    # whose command a stall kept below breakaway, and then the run follows the host (physics, not the loop)
+    ctl.wait_line(lambda s: (progress_time(s) or 0) >= 2.7, timeout=60)
+    for _ in range(3):
+        time.sleep(0.05)
+        ctl.p.send_signal(signal.SIGSTOP)
+        time.sleep(0.06)
+        ctl.p.send_signal(signal.SIGCONT)
+        time.sleep(0.24)
+    ctl.p.wait(timeout=60)
+    ctl.stop()
+    rig.stop()
+    assert ctl.p.returncode == 0, ctl.output
+    res, data = load_run(tmp_path / "held")
+    assert res["complete"], res["result"]
+    assert res["timing"]["wake_jitter_us"]["max"] > 50e3          # the stalls happened
+    assert res["held_cycles"] >= 3 * 20                         # and their catch-up cycles held the command
+    off = run_offline(load_config(cfg), 5)
+    # the estimate never exceeds the fastest the trolley moves offline by more than quantisation
+    v_off = np.abs(off.data["trolley_velocity"]).max()
+    assert np.abs(data["trolley_velocity"]).max() < 1.5 * v_off
+    # and it still arrives: within the soft limits, settled near the target
+    assert res["metrics"]["steady_state_error"] == pytest.approx(off.metrics.steady_state_error, abs=0.002)
+    check_recording_complete(tmp_path / "held", res, data)
 
 
 def stop_delay(frames) -> float:
@@ -244,7 +299,6 @@ def stop_delay(frames) -> float:
 
 @pytest.mark.parametrize("how", ["kill", "sigstop"])
 def test_realtime_silent_rig_stops_within_the_sensor_timeout(start_process, bus_args, tmp_path, how):
-    realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
     rig = start_process("rig", *bus_args[0], *RIG_WATCHDOG)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / how), "--config", cfg)
@@ -268,13 +322,14 @@ def test_realtime_silent_rig_stops_within_the_sensor_timeout(start_process, bus_
     # the timeout (TIMEOUT_PERIODS periods), plus one period to notice, plus a margin for a loaded
     # 2-core host (a CI run saw 168 ms while other jobs ran): well short of any other stop's time.
     # Below: a sample is stamped at its cycle's wake-up and bus.log stamps it when read, which a
-    # host that preempts the loop between the two puts later (CI saw 245.6 ms for 250): 10 % off,
-    # still far from a timeout in the wrong unit or not applied.
-    assert 0.9 * TIMEOUT_PERIODS * 0.001 <= stop_delay(frames) < TIMEOUT_PERIODS * 0.001 + 0.001 + 0.25
+    # host that holds the loop up between the two puts later by as much (CI saw 245.6 and 207.9 ms
+    # for 250): a stall of up to STALL_LIMIT_MS off, still far from a timeout in the wrong unit or not applied.
+    delay = stop_delay(frames)
+    assert (TIMEOUT_PERIODS - STALL_LIMIT_MS) * 0.001 <= delay < TIMEOUT_PERIODS * 0.001 + 0.001 + 0.25, \
+        (delay, res["timing"]["wake_jitter_us"])
 
 
 def test_realtime_injected_fault_and_sway_limit_stop_the_run(start_process, bus_args, tmp_path):
-    realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
     ctl, _ = run_pair(start_process, bus_args, tmp_path, "fault", lockstep=False, config=cfg,
                       rig_extra=("--inject-fault-at", "1.5"), timeout=60)
@@ -295,7 +350,6 @@ def test_realtime_injected_fault_and_sway_limit_stop_the_run(start_process, bus_
 
 def test_realtime_junk_frames_are_rejected_counted_and_the_run_completes(start_process, bus_args, tmp_path,
                                                                             test_bus):
-    realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT + "[trajectory]\nduration = 6.0\n")
     rig = start_process("rig", *bus_args[0], "--config", cfg, *RIG_WATCHDOG)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "j"), "--config", cfg)
@@ -319,7 +373,6 @@ def test_realtime_junk_frames_are_rejected_counted_and_the_run_completes(start_p
 
 
 def test_sigterm_disables_the_drive_and_keeps_the_recording(start_process, bus_args, tmp_path):
-    realtime_only(bus_args)
     cfg = write(tmp_path, "rt.toml", TOLERANT)
     rig = start_process("rig", *bus_args[0], *RIG_WATCHDOG)
     ctl = start_process("control", *bus_args[0], "--case", "5", "--run-dir", str(tmp_path / "t"), "--config", cfg)
@@ -350,6 +403,7 @@ lock_memory = false
 """
 
 
+@pytest.mark.vcan
 def test_realtime_at_200_hz_on_every_bus_also_under_emulation(start_process, bus_args, tmp_path):
     """Real time over SocketCAN too, where SocketCAN exists (the VM lane, 5-10x slower Python): at
     200 Hz an emulated machine mostly keeps up, so this checks behaviour (every cycle, the trolley
@@ -363,7 +417,12 @@ def test_realtime_at_200_hz_on_every_bus_also_under_emulation(start_process, bus
         # An emulated machine under load can starve both processes for seconds (measured at load 4:
         # wake-up lateness median 118 ms, p99 2.2 s at 200 Hz). Then the run must stop *safely*:
         # the host's lateness explains it, the drive is left disabled, nothing recorded is lost.
-        assert res["timing"]["wake_jitter_us"]["median"] > 5000, res["result"]
+        if res["cycles"] == 0:
+            # stopped in start-up: only a start-up timeout may explain it (seen in 2 of 3 VM runs
+            # on 2026-12-19 at 200 Hz under emulation)
+            assert re.search(r"within .* s|after the ENABLE command", res["result"]), res["result"]
+        else:
+            assert (res["timing"]["wake_jitter_us"]["median"] or 0.0) > 5000, res["result"]
         disable_commands_at_end(check_recording_complete(tmp_path / "slow", res, data))
         assert s["last_command_flags"] == 0 and s["state_at_exit"] in ("DISABLED", "FAULT")
         return
@@ -390,8 +449,6 @@ def test_controller_memory_stays_flat_over_a_long_run(start_process, bus_args, t
     """A 60 s experiment in lockstep: the controller's memory at 15 s and at 55 s of experiment time
     is the same within 2 MB (its rows are preallocated; recording and telemetry queues are bounded
     and drained)."""
-    if bus_args[0][1] == "socketcan":
-        pytest.skip("a minute of cycles is too slow under emulation; the memory does not depend on the bus")
     cfg = write(tmp_path, "long.toml", "[trajectory]\nduration = 60.0\n")
     rig = start_process("rig", *bus_args[0], "--lockstep", "--config", cfg, "--no-telemetry")
     ctl = start_process("control", *bus_args[0], "--lockstep", "--config", cfg, "--case", "5",
