@@ -33,6 +33,7 @@ RIG_WATCHDOG = ("--watchdog-ms", "300")
 # 0.042-0.047, once in CI 0.100 (offline 0.022); with the anti-sway term off it is 3.9 deg.
 SWAY_TOLERANCE_DEG = 0.15
 STALL_LIMIT_MS = 60.0     # host_starvation
+P99_LIMIT_MS = 10.0       # host_starvation
 
 
 def host_starvation(res, limit_ms: float = STALL_LIMIT_MS) -> str | None:
@@ -46,9 +47,16 @@ def host_starvation(res, limit_ms: float = STALL_LIMIT_MS) -> str | None:
     at cruise speed, 0.7 mm off offline on a quieter host). What a stall still does is the plant's: a command held
     while the trolley is slow can slow it on the sticking rail (80 ms at 1.5 s: 18 A held where
     offline sent 22 A, the trolley at 0.03 m/s against 0.1, 8 mm more overshoot)."""
-    worst = (res["timing"]["wake_jitter_us"]["max"] or 0.0) / 1e3
+    wake = res["timing"]["wake_jitter_us"]
+    worst = (wake["max"] or 0.0) / 1e3
     if worst > limit_ms:
         return f"the host stalled the control loop for {worst:.0f} ms ({res['timing']['overruns']} overruns)"
+    # Many shorter stalls are the same starvation: a stop-27 CI run had 47.6 ms at most but a wake-up
+    # p99 of 24 ms (the fair server's 50 ms a second, every second) and 0.23 deg of arrival sway;
+    # runs at p99 5.7-8 ms still met every bound.
+    p99 = (wake["p99"] or 0.0) / 1e3
+    if p99 > P99_LIMIT_MS:
+        return f"the host held the control loop up all run: wake-up p99 {p99:.1f} ms, worst {worst:.0f} ms"
     if not res["complete"] and " silent: " in res["result"]:
         return res["result"]
     return None
