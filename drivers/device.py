@@ -185,6 +185,7 @@ class DeviceError(Exception):
 
 
 EXTENDED = 1 << 31
+HIDDEN_WAIT_S = 1.0       # start-up waits at most this long for a listed node to connect to the controller
 MASTER_LISTEN_S = 0.3     # start-up listens this long for another master (at 1 kHz: ~300 of its frames)
 # linux/can/error.h: error frame classes (in the identifier) and controller status (data byte 1)
 CAN_ERR_CRTL, CAN_ERR_BUSOFF = 0x004, 0x040
@@ -296,10 +297,22 @@ class DeviceSet:
         state = getattr(self.bus, "state", None)      # interfaces that report it (pcan, kvaser, ...)
         if state in (can.BusState.ERROR, can.BusState.PASSIVE):
             return f"CAN bus state {state.name} reported by the interface"
+        hidden = self._unseen_peers()
+        if hidden:
+            return hidden
         if self.port.send_errors:
             return (f"CAN send failed {self.port.send_errors} time(s) (last: {self.port.last_send_error}): "
                     "a drive command may not have gone out")
         return None
+
+    def _unseen_peers(self, grace_s: float | None = None) -> str | None:
+        """On a point-to-point bus (crane_local), nodes on the bus that have not connected to this
+        one: they could command the rig unheard (CAN itself broadcasts every frame to every node)."""
+        unseen = getattr(self.bus, "unseen_peers", None)
+        if not callable(unseen):
+            return None
+        who = unseen() if grace_s is None else unseen(grace_s)
+        return f"a node on the bus is not connected to this controller: {who}" if who else None
 
     def poll(self, now: float, timeout: float = 0.0) -> int:
         """Handle what has arrived (waiting up to `timeout` for the first frame), at most max_frames."""
@@ -363,6 +376,14 @@ class DeviceSet:
         if other:
             raise DeviceError(f"another master is running this rig: {other} on the bus; stop it first "
                               "(starting here would take its drive over)")
+        # the nodes already on the bus have connected to this one by now (a later joiner connects
+        # at once): wait a little for a slow one, then refuse to start while one is hidden
+        end = time.monotonic() + HIDDEN_WAIT_S
+        while (hidden := self._unseen_peers(0.0)) and time.monotonic() < end:
+            self.recv(0.02)
+        if hidden:
+            raise DeviceError(f"{hidden}; frames it sends to the rig would go unseen: stop it, or have it join the "
+                              "bus as every node does (drivers/localbus.py)")
         for d in self.devices:
             d.start(deadline)
 

@@ -20,6 +20,16 @@ LAN reaches it (hop limit 0 only limits what this host *sends*), and one junk da
   connects at once to the instances with earlier names, and waits up to 2 * RELIST_S for those
   with later names (they list the folder every RELIST_S, while they poll) to connect to it.
   A frame sent before a peer has connected does not reach that peer (a node not yet on the wire).
+- no hidden nodes: a connection is accepted only from a process that has a socket listed in the
+  folder (its pid, by SO_PEERCRED) and runs as this user; others are closed unread and counted in
+  `refused_peers`. Both ends of a new connection send a hello datagram first; a listed node from
+  which this one has no hello within UNSEEN_AFTER_S (not connected, or connected and never reading)
+  is named by `unseen_peers()`: on a point-to-point bus such a node could talk to the rig unheard by
+  the controller (CAN itself is a broadcast medium), so the controller refuses to start or stops.
+  A thread per bus accepts connections as they come (it wakes for nothing else), so a node that is
+  open but not reading still answers, as a CAN node hears the bus whether or not it reads.
+  (A process of this user written to fake all of this could still send to one node only; that
+  user can also ptrace the controller: the bus guards against mistakes and other users.)
 
 Use it as any python-can interface: ``can.Bus(interface="crane_local", channel="crane")``,
 ``python -m can.logger -i crane_local -c crane`` (registered as a ``can.interface`` entry point).
@@ -35,6 +45,7 @@ import socket
 import stat
 import struct
 import sys
+import threading
 import time
 
 import can
@@ -44,11 +55,16 @@ _CHANNEL_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 # magic, version, flags, dlc, arbitration id, timestamp [s]; then `dlc` data bytes
 _HEAD = struct.Struct("<2sBBBId")
 _MAGIC, _VERSION = b"CL", 1
+_HELLO = b"CH\x01"               # the first datagram on each new connection, both ways
 _EXT, _RTR, _ERR, _FD, _BRS, _ESI = 1, 2, 4, 8, 16, 32
 _instances = itertools.count()
 MAX_SEND_WAIT_S = 1.0
 RELIST_S = 0.25
 LOOK_S = 0.005                    # how often send/recv look for peers that came (the listener wakes recv too)
+# a listed node not connected to us after this long is unseen: a joining node connects to the earlier
+# ones at once and the earlier ones list the folder every RELIST_S; 2 s leaves a busy host room
+UNSEEN_AFTER_S = 2.0
+_UCRED = struct.Struct("3i")      # struct ucred: pid, uid, gid (SO_PEERCRED)
 
 
 def bus_root() -> str:
@@ -88,6 +104,27 @@ def _pid_alive(sock_name: str) -> bool:
     except (ValueError, OSError):
         return True
     return True
+
+
+def _peer_cred(c: socket.socket) -> tuple[int, int]:
+    """(pid, uid) of the process at the other end of a Unix socket; (-1, -1) where unknown."""
+    try:
+        pid, uid, _ = _UCRED.unpack(c.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _UCRED.size))
+        return pid, uid
+    except (OSError, AttributeError, struct.error):
+        return -1, -1
+
+
+def _peer_pid(c: socket.socket) -> int:
+    return _peer_cred(c)[0]
+
+
+def _command_line(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read(300).replace(b"\0", b" ").decode(errors="replace").strip() or "?"
+    except OSError:
+        return "?"
 
 
 _SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29)     # Linux; struct timeval in SCM_TIMESTAMP
@@ -167,6 +204,11 @@ class LocalBus(can.BusABC):
             raise can.CanInitializationError(f"crane_local: cannot bind {self.path}: {exc}") from exc
         self._listener.setblocking(False)
         self._conns: dict[str, socket.socket] = {}   # peer name (or "in-<fd>" for accepted) -> connection
+        self._conn_pid: dict[str, int] = {}           # connection key -> the peer's pid (SO_PEERCRED)
+        self._greeted: set[str] = set()               # connections whose peer's hello came
+        self._listed_since: dict[str, float] = {}     # other listed names -> when this bus first saw them
+        self.refused_peers = 0    # connections from a process with no listed socket, or another user: closed
+        self.refused_pids: list[int] = []             # their pids (the first 16)
         self._peer_gone: set[str] = set()             # peers that cannot take frames any more
         self._dir_mtime = -1
         self._next_list = 0.0
@@ -176,9 +218,23 @@ class LocalBus(can.BusABC):
         self.tx_dropped = 0       # frame copies a peer could not take (its buffer full: it is stalled)
         self.rx_malformed = 0     # datagrams that were not frames: skipped
         self._closed = False
+        self._accept_lock = threading.Lock()
         self._refresh_peers()
         self._await_later_peers()
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+        self._wake_r, self._wake_w = os.pipe()
+        self._acceptor = threading.Thread(target=self._accept_loop, name=f"crane_local accept {self.name}", daemon=True)
+        self._acceptor.start()
+
+    def _accept_loop(self) -> None:
+        while not self._closed:
+            try:
+                ready, _, _ = select.select([self._listener, self._wake_r], [], [])
+            except (OSError, ValueError):
+                return
+            if self._closed or self._wake_r in ready:
+                return
+            self._accept()
 
     def _await_later_peers(self) -> None:
         """Peers with later names connect to us at their next listing (<= RELIST_S): wait for them,
@@ -212,11 +268,12 @@ class LocalBus(can.BusABC):
             return
         self._dir_mtime, self._next_list = mtime, now + RELIST_S
         try:
-            names = sorted(n for n in os.listdir(self.dir) if n.endswith(".sock") and n < self.name)
+            listed = sorted(n for n in os.listdir(self.dir) if n.endswith(".sock") and n != self.name)
         except OSError:
             return
-        for n in names:
-            if n in self._conns:
+        self._listed_since = {n: self._listed_since.get(n, now) for n in listed}
+        for n in listed:
+            if n in self._conns or n > self.name:
                 continue
             c = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
             try:
@@ -236,6 +293,8 @@ class LocalBus(can.BusABC):
             c.setblocking(False)
             self._grow_buffers(c)
             self._conns[n] = c
+            self._conn_pid[n] = _peer_pid(c)
+            self._hello(c)
 
     @staticmethod
     def _grow_buffers(c: socket.socket) -> None:
@@ -250,6 +309,10 @@ class LocalBus(can.BusABC):
             pass
 
     def _accept(self) -> None:
+        with self._accept_lock:            # the acceptor thread and recv/send both call this
+            self._accept_locked()
+
+    def _accept_locked(self) -> None:
         while True:
             try:
                 c, _ = self._listener.accept()
@@ -257,12 +320,56 @@ class LocalBus(can.BusABC):
                 return
             except OSError:
                 return
+            pid, uid = _peer_cred(c)
+            if uid not in (os.getuid(), 0) or not self._is_listed(pid):
+                c.close()          # unread: a hidden node (connected to some nodes, unseen by others)
+                self.refused_peers += 1
+                if len(self.refused_pids) < 16:
+                    self.refused_pids.append(pid)
+                continue
             c.setblocking(False)
             self._grow_buffers(c)
-            self._conns[f"in-{c.fileno()}"] = c
+            key = f"in-{c.fileno()}"
+            self._conns[key] = c
+            self._conn_pid[key] = pid
+            self._hello(c)
+
+    @staticmethod
+    def _hello(c: socket.socket) -> None:
+        try:
+            c.send(_HELLO)         # a new connection's buffer is empty: this does not block
+        except OSError:
+            pass
+
+    def _is_listed(self, pid: int) -> bool:
+        """Whether process `pid` has a socket in the folder: every bus instance is listed before it
+        connects to anyone (bound, listening, renamed into place), so a connection from a process
+        that is not listed comes from something other than a LocalBus."""
+        prefix = f"{pid:010d}-"
+        try:
+            return any(n.startswith(prefix) and n.endswith(".sock") for n in os.listdir(self.dir))
+        except OSError:
+            return False
+
+    def unseen_peers(self, grace_s: float = UNSEEN_AFTER_S) -> str | None:
+        """The listed nodes that have not connected to this one within `grace_s` of being listed
+        (each with its command line), or None. Such a node can send to other nodes frames this one
+        never sees."""
+        self._refresh_peers()
+        now = time.monotonic()
+        pids = {self._conn_pid.get(k) for k in self._greeted}
+        out = []
+        for n, since in self._listed_since.items():
+            pid = int(n.split("-", 1)[0]) if n.split("-", 1)[0].isdigit() else -1
+            if pid in pids or now - since < grace_s or not _pid_alive(n):
+                continue
+            out.append(f"pid {pid} ({_command_line(pid)}) listed as {n}")
+        return "; ".join(out) or None
 
     def _drop(self, key: str) -> None:
         self._peer_gone.discard(key)
+        self._conn_pid.pop(key, None)
+        self._greeted.discard(key)
         c = self._conns.pop(key, None)
         if c is not None:
             c.close()
@@ -327,7 +434,10 @@ class LocalBus(can.BusABC):
                     continue
                 msg = unpack(buf, self.channel)
                 if msg is None:
-                    self.rx_malformed += 1
+                    if buf == _HELLO:
+                        self._greeted.add(key)
+                    else:
+                        self.rx_malformed += 1
                     continue
                 msg.timestamp = _kernel_time(anc)   # when it reached us, as SocketCAN reports it
                 msg.is_rx = True
@@ -358,6 +468,14 @@ class LocalBus(can.BusABC):
             os.unlink(self.path)
         except OSError:
             pass
+        if getattr(self, "_acceptor", None) is not None:     # (absent if __init__ failed before it)
+            try:
+                os.write(self._wake_w, b"x")
+            except OSError:
+                pass
+            self._acceptor.join(timeout=1.0)
+            for fd in (self._wake_r, self._wake_w):
+                os.close(fd)
         for key in list(self._conns):
             self._drop(key)
         self._listener.close()

@@ -146,6 +146,12 @@ class TappedBus:
     def shutdown(self) -> None:
         self._bus.shutdown()
 
+    def __getattr__(self, name: str):
+        # what the interface itself reports (python-can's `state`, crane_local's `unseen_peers`, ...)
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self._bus, name)
+
     @property
     def state(self):
         """The interface's bus state where it reports one (python-can BusState), else None."""

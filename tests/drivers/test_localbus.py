@@ -9,7 +9,7 @@ import time
 import can
 import pytest
 
-from drivers.localbus import LocalBus, bus_root, pack
+from drivers.localbus import UNSEEN_AFTER_S, LocalBus, bus_root, pack
 
 
 @pytest.fixture
@@ -292,3 +292,98 @@ def test_a_socket_path_at_the_unix_limit_still_joins(tmp_path, monkeypatch):
     finally:
         a.shutdown()
         b.shutdown()
+
+
+HIDDEN_NODE = """
+import socket, sys, time
+s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+s.connect(sys.argv[1])
+try:
+    s.send(bytes.fromhex(sys.argv[2]))
+    print("sent", flush=True)
+except OSError:                 # the node already closed the connection
+    print("closed", flush=True)
+time.sleep(float(sys.argv[3]))
+"""
+
+
+def test_a_node_that_is_not_listed_is_refused_and_none_of_its_frames_arrive(root):
+    """A process that connects to one node without a socket of its own in the folder (so no other
+    node could connect to it) is a hidden node: refused unread, counted, its pid named."""
+    bus = LocalBus("ch")
+    try:
+        p = subprocess.Popen([sys.executable, "-c", HIDDEN_NODE, bus.path, pack(msg(0x201, b"\x0f\x00")).hex(), "3"],
+                             stdout=subprocess.PIPE, text=True)
+        try:
+            assert p.stdout.readline().strip() in ("sent", "closed")
+            assert drain(bus, 0.3) == []
+            assert bus.refused_peers == 1 and bus.refused_pids == [p.pid]
+        finally:
+            p.kill()
+            p.wait()
+    finally:
+        bus.shutdown()
+
+
+LISTED_NODE_TALKING_TO_ONE = """
+import os, socket, sys, time
+folder, target = sys.argv[1], sys.argv[2]
+me = os.path.join(folder, f"{os.getpid():010d}-0000.sock")
+l = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+l.bind(me); l.listen(4)                      # listed, as a LocalBus is, but it connects to one node only
+s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+s.connect(target)
+s.send(b"CH\x01")                            # its hello, as a LocalBus sends it
+s.send(bytes.fromhex(sys.argv[3]))
+print("sent", flush=True)
+time.sleep(30)
+"""
+
+
+def test_a_listed_node_that_talks_to_one_node_only_is_named_by_the_others(root):
+    """On a point-to-point bus a node can send to the rig and skip the controller: every node it has
+    not connected to names it (the controller refuses to start or stops on it), the node it talks to
+    does not."""
+    ctl, rig = LocalBus("ch"), LocalBus("ch")      # stand-ins: only their connections matter here
+    p = subprocess.Popen([sys.executable, "-c", LISTED_NODE_TALKING_TO_ONE, str(root / "ch"), rig.path,
+                          pack(msg(0x201, b"\x0f\x00")).hex()], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "sent"
+        assert [m.arbitration_id for m in drain(rig, 0.3)] == [0x201]      # listed: accepted
+        assert ctl.unseen_peers() is None               # not yet: a joining node gets UNSEEN_AFTER_S
+        deadline = time.monotonic() + 10
+        while ctl.unseen_peers() is None and time.monotonic() < deadline:
+            drain(ctl, 0.05)
+            drain(rig, 0.05)
+        seen = ctl.unseen_peers()
+        assert seen is not None and f"pid {p.pid} (" in seen and "python" in seen, seen   # with its command
+        assert rig.unseen_peers() is None               # it said hello to the rig
+        assert ctl.refused_peers == 0 and rig.rx_malformed == 0
+    finally:
+        p.kill()
+        p.wait()
+        ctl.shutdown()
+        rig.shutdown()
+    # once it is gone it is no longer named (its socket file may stay behind)
+    fresh = LocalBus("ch")
+    try:
+        end = time.monotonic() + UNSEEN_AFTER_S + 0.5
+        while time.monotonic() < end:
+            drain(fresh, 0.1)
+        assert fresh.unseen_peers() is None
+    finally:
+        fresh.shutdown()
+
+
+def test_nodes_that_join_normally_are_never_unseen(root):
+    buses = [LocalBus("ch") for _ in range(4)]
+    try:
+        end = time.monotonic() + UNSEEN_AFTER_S + 0.6
+        while time.monotonic() < end:
+            for b in buses:
+                drain(b, 0.02)
+        assert [b.unseen_peers() for b in buses] == [None] * 4
+        assert sum(b.refused_peers for b in buses) == 0
+    finally:
+        for b in buses:
+            b.shutdown()
