@@ -125,6 +125,15 @@ class Demo:
             self.out(f"demo: live telemetry on Zenoh ({tel.listen}, {tel.rig_listen}); watch it from another "
                      f"terminal with:  hil watch" + ("" if tel.rig_name == "crane1" else f" --rig-name {tel.rig_name}"))
         results: dict[int, dict] = {}
+        caught: list[int] = []
+
+        def interrupt(signum, frame):
+            # explicit, not Python's default: a demo started where SIGINT is ignored (a background job of
+            # a script) must still stop on it, and SIGTERM must stop the children too, not orphan them
+            caught.append(signum)
+            raise KeyboardInterrupt
+
+        old = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             for case in cases:
                 self.out(f"case {case}:")
@@ -134,13 +143,17 @@ class Demo:
                     self.out(f"  case {case} STOPPED: {r['result']}")
         except KeyboardInterrupt:
             self.out("\ndemo: interrupted; stopping the controller (drive disabled) and the rig")
-            return 130
+            return 128 + (caught[0] if caught else signal.SIGINT)     # 130 SIGINT, 143 SIGTERM
         finally:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)      # the children's stop is not interrupted in turn
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
             for c in self.children:        # the controller first: it disables the drive
                 if c.name == "control":
                     c.stop(signal.SIGINT)
             for c in self.children:
                 c.stop()
+            for sig, h in old.items():
+                signal.signal(sig, h)
         self._summary(results)
         return 0 if results and all(r["complete"] for r in results.values()) else 3
 

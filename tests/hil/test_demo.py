@@ -4,6 +4,8 @@ import os
 import re
 import signal
 
+import pytest
+
 from tests.conftest import progress_time
 from tests.hil.process.test_control import clean_realtime_run
 
@@ -59,18 +61,25 @@ def test_demo_runs_a_case_prints_results_and_report_reproduces_them(start_proces
         assert (case_dir / name).stat().st_size > 10_000, name
 
 
-def test_demo_ctrl_c_stops_both_processes_and_keeps_the_recording(start_process, bus_args, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_demo_ctrl_c_stops_both_processes_and_keeps_the_recording(start_process, bus_args, tmp_path, sig):
+    """Also when the demo starts with SIGINT ignored, as a background job of a script does (a CI run
+    lost the SIGINT that way: the demo ran to its end), and on SIGTERM."""
     cfg = tmp_path / "short.toml"
     cfg.write_text(SHORT)
-    demo = start_process("demo", *bus_args[0], "--config", str(cfg), "--out", str(tmp_path / "runs"))
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)     # inherited by the demo through exec
+    try:
+        demo = start_process("demo", *bus_args[0], "--config", str(cfg), "--out", str(tmp_path / "runs"))
+    finally:
+        signal.signal(signal.SIGINT, before)
     demo.wait_line(lambda s: (progress_time("progress " + s.strip()) or 0) >= 1.0, timeout=60)
-    demo.p.send_signal(signal.SIGINT)
+    demo.p.send_signal(sig)
     demo.p.wait(timeout=60)
     out = demo.stop()
-    assert demo.p.returncode == 130, out
+    assert demo.p.returncode == 128 + sig, out
     assert all(gone(p) for p in pids(out)) and len(pids(out)) == 2
     res = json.loads((demo_dir(tmp_path / "runs") / "case5" / "result.json").read_text())
-    assert res["result"] == "stopped by SIGINT" and res["bus_log"]["complete"]
+    assert res["result"] == "stopped by SIGINT" and res["bus_log"]["complete"]      # the demo stops it with SIGINT
 
 
 def test_report_names_a_folder_that_is_not_a_run(start_process, tmp_path):
