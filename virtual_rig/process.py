@@ -326,12 +326,15 @@ class RigProcess:
         udp_multicast and crane_local) rather than when this process got to it. A rig held up for
         10 ms that then answers the SYNCs queued meanwhile samples the plant at each SYNC, as a drive
         does, not 10 ms later: the controller would see the trolley jump (a false plausibility stop
-        seen at load 4). Never before the plant's last step, never after `t`."""
+        seen at load 4). Never before the plant's last step, never after `t`. (In lockstep the plant has
+        no wall time: `_t_plant` is None there.)"""
         ts = msg.timestamp
         if not ts or ts != ts:
             return t
         came = ts - (time.time() - time.monotonic())     # bus timestamps are on the wall clock
-        return t if not 0.0 < t - came <= 1.0 else max(self._t_plant, came)
+        if not 0.0 < t - came <= 1.0:
+            return t
+        return came if self._t_plant is None else max(self._t_plant, came)
 
     def _advance_to(self, t: float) -> None:
         """Sync mode: integrate the plant up to wall time `t` (at rest before the first ENABLE) and

@@ -34,7 +34,12 @@ def test_lockstep_case5_through_cia402_and_dbc_is_the_offline_run_bit_for_bit(st
     syncs = [f for f in frames if f.arbitration_id == 0x080 and not f.is_rx]
     assert len(syncs) >= res["cycles"]
     s = rig.summary()
-    assert s["devices"]["Cia402Node"]["nmt_state"] == "OPERATIONAL"
+    node = s["devices"]["Cia402Node"]
+    assert node["nmt_state"] == "OPERATIONAL"
+    # the drive took every frame and watched the controller's heartbeat all along (a lockstep rig once
+    # failed on each heartbeat's arrival time and latched a false heartbeat loss when one got through)
+    assert node["frames_rejected"]["error"] == 0 and node["consumer_heartbeat_timeouts"] == 0, node
+    assert node["t_master_heartbeat"] is not None
     assert s["plant_steps"] - s["ramp_steps"] == res["cycles"]       # then the quick stop's ramp, on its SYNCs
     if emulated(bus_args):
         return
