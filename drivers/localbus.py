@@ -106,6 +106,23 @@ def _pid_alive(sock_name: str) -> bool:
     return True
 
 
+def _pid_running(pid: int) -> bool:
+    """Whether process `pid` exists and is not a zombie (killed, not yet reaped by its parent: its
+    socket file stays, but it can send nothing)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat_line = f.read(512)
+        return stat_line[stat_line.rindex(b")") + 2:][:1] not in (b"Z", b"X")
+    except (OSError, ValueError):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except OSError:
+            return True
+        return True
+
+
 def _peer_cred(c: socket.socket) -> tuple[int, int]:
     """(pid, uid) of the process at the other end of a Unix socket; (-1, -1) where unknown."""
     try:
@@ -361,7 +378,7 @@ class LocalBus(can.BusABC):
         out = []
         for n, since in self._listed_since.items():
             pid = int(n.split("-", 1)[0]) if n.split("-", 1)[0].isdigit() else -1
-            if pid in pids or now - since < grace_s or not _pid_alive(n):
+            if pid <= 0 or pid in pids or now - since < grace_s or not _pid_running(pid):
                 continue
             out.append(f"pid {pid} ({_command_line(pid)}) listed as {n}")
         return "; ".join(out) or None

@@ -387,3 +387,27 @@ def test_nodes_that_join_normally_are_never_unseen(root):
     finally:
         for b in buses:
             b.shutdown()
+
+
+def test_a_node_killed_and_not_yet_reaped_is_not_unseen(root):
+    """kill -9 leaves the socket file and, until its parent reaps it, a zombie with that pid: it can
+    send nothing, so it is not a hidden node (a CI run stopped a rig-dies test on it)."""
+    bus = LocalBus("ch")
+    code = ("import sys, time\nfrom drivers.localbus import LocalBus\nb = LocalBus('ch')\n"
+            "print('up', flush=True)\ntime.sleep(60)\n")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                         cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    try:
+        assert p.stdout.readline().strip() == "up"
+        drain(bus, 0.2)
+        p.kill()                                  # not waited for: a zombie
+        end = time.monotonic() + UNSEEN_AFTER_S + 0.5
+        while time.monotonic() < end:
+            drain(bus, 0.1)
+        assert open(f"/proc/{p.pid}/stat").read().split(") ")[1][0] == "Z"
+        assert any(n.startswith(f"{p.pid:010d}-") for n in os.listdir(root / "ch"))      # its socket stayed
+        assert bus.unseen_peers() is None
+    finally:
+        p.kill()
+        p.wait()
+        bus.shutdown()
