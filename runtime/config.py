@@ -19,11 +19,11 @@ class RealtimeConfig:
     freeze_gc: bool = True       # gc.freeze() + gc.disable() for the run
     spin_us: float = 100.0       # busy-wait the last part of each period [us] (both processes spin: keep it short)
     gil_switch_us: float = 100.0  # sys.setswitchinterval for the run; 0 keeps CPython's 5 ms
-    helper_sched_priority: int = 0  # > 0: the helper threads (telemetry, recording monitor, progress) at
-                                    # SCHED_FIFO this priority for the run, below the loop and above normal
-                                    # processes, so a helper holding the GIL never waits for a busy neighbour's
-                                    # time slice. Off by default: on a 2-core host with the kernel's fair server
-                                    # the extra real-time load cost more than it gave (docs/performance.md)
+    helper_sched_priority: int = 1  # > 0: the helper threads (telemetry, recording monitor, progress) at
+                                    # SCHED_FIFO this priority for the run (only where the loop got SCHED_FIFO),
+                                    # below the loop and above normal processes, so a helper holding the GIL
+                                    # never waits for a busy neighbour's time slice; 0: off. At load 8-11 it
+                                    # took the false stops from 8 in 20 runs to 1 in 10 (docs/performance.md)
 
     def __post_init__(self) -> None:
         require(0 <= self.sched_priority <= 99, "realtime.sched_priority", self.sched_priority, "must be in [0, 99]")
