@@ -21,6 +21,19 @@ from runtime.recording_writer import (CYCLES, FRAME, FRAMES_STORED, FRAMES_WRITT
                                       frame_flags)
 
 
+def read_bus_log(path: Path):
+    """The frames of a bus recording, each with its absolute timestamp [UNIX s], in any format BusLog
+    writes. (can.LogReader gives ASC timestamps relative to the start unless told otherwise, and drops
+    that option for `.asc.gz`.)"""
+    name = Path(path).name.lower()
+    if name.endswith(".asc.gz"):
+        import gzip
+        return can.ASCReader(gzip.open(path, "rt"), relative_timestamp=False)
+    if name.endswith(".asc"):
+        return can.ASCReader(str(path), relative_timestamp=False)
+    return can.LogReader(str(path))
+
+
 class BusLog:
     """bus.log, written by a process of its own (runtime/recording_writer.py) from a ring of frames in
     shared memory: `offer()` only packs the frame into its slot. The writer takes the frames every

@@ -123,6 +123,30 @@ class CsvWriter:
         return {"rows": self.written[0], "timing_rows": self.written[1]}
 
 
+def asc_writer(can, path: Path):
+    """python-can's ASCWriter, its start time made exact. ASC timestamps are relative to the header's
+    "Begin Triggerblock" time, which has milliseconds only, and python-can 4.6 writes them without zero
+    padding (".48" for 48 ms, which its own reader and CANoe read as 480 ms). Here the milliseconds
+    are padded, and the start is the first frame's time cut to its millisecond, so header + relative
+    time gives back every frame's absolute time to the microsecond (`can.LogReader(path,
+    relative_timestamp=False)`; the header is in the host's local time, as python-can writes it)."""
+
+    class ExactStart(can.ASCWriter):
+        def _format_header_datetime(self, dt) -> str:
+            return dt.strftime(self.FORMAT_DATE.format(f"{dt.microsecond // 1000:03d}"))
+
+        def on_message_received(self, msg) -> None:
+            if not self.header_written:      # opens the trigger block on the whole millisecond
+                self.log_event("crane-hil: frames timed from the start of this millisecond",
+                               math.floor(msg.timestamp * 1000) / 1000)
+            super().on_message_received(msg)
+
+    if path.name.lower().endswith(".gz"):
+        import gzip
+        return ExactStart(gzip.open(path, "wt"))
+    return ExactStart(str(path))
+
+
 class FrameWriter:
     def __init__(self, mem, spec: dict):
         import can
@@ -134,6 +158,8 @@ class FrameWriter:
             self.out = WholeLines(path)
             self.buf = io.StringIO()
             self.writer = can.CanutilsLogWriter(self.buf, channel=self.channel)
+        elif path.name.lower().endswith((".asc", ".asc.gz")):
+            self.writer = asc_writer(can, path)
         else:
             self.writer = can.Logger(str(path))
         self.file = getattr(self.writer, "file", None)

@@ -33,9 +33,13 @@ TIMING_UNITS = {
     "controller_us": ("us", "phase 3: the reference and controller.step()"),
     "command_us": ("us", "phase 4: encode and send the drive command"),
     "observe_us": ("us", "phase 5: the recorded row to the recording and telemetry"),
+    # the cycle's wake-up on the wall clock: what lines frames and events up with their cycle (MCAP
+    # export; in lockstep a cycle's wall time and its experiment time differ)
+    "wall_clock": ("s", "UNIX time (UTC) at the cycle's wake-up"),
 }
 TIMING_COLUMNS = tuple(TIMING_UNITS)
-PHASES = TIMING_COLUMNS[4:]
+PHASES = ("poll_us", "check_us", "controller_us", "command_us", "observe_us")
+assert set(PHASES) <= set(TIMING_COLUMNS)
 
 
 def row_schema() -> dict:

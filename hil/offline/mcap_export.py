@@ -7,8 +7,11 @@ Channels (JSON messages, each with a JSON Schema whose properties carry their un
   /can/raw        every frame of the bus recording: id, extended, direction, dlc, data (hex)
   /can/<MESSAGE>  frames decoded with drivers/crane.dbc (and the run's [device.dbc] file)
 Metadata records: "config" (config.toml), "run_info" (versions, revision, host), "result".
-Log times are wall-clock nanoseconds: rows at result.json's wall_clock_cycle0 + time, frames at
-their recorded timestamps (both UTC), so rows and frames line up in Foxglove's timeline.
+One timeline (`Timeline`), in wall-clock nanoseconds (UTC): rows and timing at the run's anchor +
+the row's time; frames and events at their own wall-clock time in real time, and in lockstep (where
+a cycle takes less wall time than its period) at the time of the cycle they happened in, found from
+timing.csv's wall_clock column. The anchor is result.json's wall_clock_cycle0, or for a killed run
+(no result.json) cycle 0's wake-up in timing.csv less its lateness.
 """
 from __future__ import annotations
 
@@ -16,11 +19,11 @@ import datetime
 import json
 from pathlib import Path
 
-import can
 import numpy as np
 
 from controller.errors import ConfigError
 from hil.offline.report import read_csv
+from runtime.recording import read_bus_log
 from runtime.row import COLUMNS, TIMING_UNITS, row_schema
 
 CRANE_DBC = Path(__file__).resolve().parents[2] / "drivers" / "crane.dbc"
@@ -55,8 +58,7 @@ def export_mcap(run_dir: Path, out: Path | None = None) -> tuple[Path, dict]:
     timing = read_csv(run_dir / "timing.csv") if (run_dir / "timing.csv").is_file() else {}
     log_name = result.get("bus_log", {}).get("file", exp.recording.bus_log)
     log_path = run_dir / log_name
-    anchor = result.get("wall_clock_cycle0")
-    t0 = datetime.datetime.fromisoformat(anchor).timestamp() if anchor else 0.0
+    line = Timeline.of_run(result, info, rows, timing, exp.dt)
     dbs = _databases(exp)
     out = Path(out) if out else run_dir / "run.mcap"
     counts: dict[str, int] = {}
@@ -78,25 +80,25 @@ def export_mcap(run_dir: Path, out: Path | None = None) -> tuple[Path, dict]:
         cols = [rows[c] for c in COLUMNS]
         for k in range(n):
             msg = {"cycle": k, **{c: _finite(float(v[k])) for c, v in zip(COLUMNS, cols)}}
-            put(ch_row, "/crane/row", t0 + float(rows["time"][k]), msg)
+            put(ch_row, "/crane/row", line.of_cycle(k), msg)
         if timing:
             ch_t = channel("/crane/timing", "crane_hil.Timing", _schema("cycle timing", TIMING_UNITS))
             tcols = {c: timing[c] for c in TIMING_UNITS if c in timing}
             for k in range(len(timing["cycle"])):
                 cyc = int(timing["cycle"][k])
                 msg = {c: (int(v[k]) if c == "cycle" else _finite(float(v[k]))) for c, v in tcols.items()}
-                put(ch_t, "/crane/timing", t0 + cyc * exp.dt, msg)
+                put(ch_t, "/crane/timing", line.of_cycle(cyc), msg)
         events = result.get("events", [])
         if events:
             ch_e = channel("/crane/event", "crane_hil.Event", json.dumps({
                 "title": "run event", "type": "object", "properties": {
                     "t": {"type": "number", "unit": "s", "description": "since the controller started [s]"},
                     "kind": {"type": "string"}, "text": {"type": "string"}}}).encode())
-            start = datetime.datetime.fromisoformat(info["wall_clock_start"]).timestamp() if info else t0
+            t_events = _unix(result.get("wall_clock_events_t0") or info.get("wall_clock_start"))
             for e in events:
-                put(ch_e, "/crane/event", start + float(e["t"]), e)
+                put(ch_e, "/crane/event", line.of_wall(t_events + float(e["t"])), e)
         if log_path.is_file():
-            _frames(w, channel, put, log_path, dbs)
+            _frames(w, channel, put, log_path, dbs, line)
         w.add_metadata("config", {"toml": (run_dir / "config.toml").read_text()})
         if info:
             w.add_metadata("run_info", {k: json.dumps(v) for k, v in info.items()})
@@ -104,6 +106,51 @@ def export_mcap(run_dir: Path, out: Path | None = None) -> tuple[Path, dict]:
             w.add_metadata("result", {k: json.dumps(v) for k, v in result.items() if k not in ("events", "run_info")})
         w.finish()
     return out, counts
+
+
+def _unix(iso: str | None) -> float:
+    return datetime.datetime.fromisoformat(iso).timestamp() if iso else 0.0
+
+
+class Timeline:
+    """The export's one clock: a cycle's time and a wall-clock time [UNIX s] -> log time [UNIX s]."""
+
+    def __init__(self, anchor: float, row_time, wall=None, lockstep: bool = False):
+        self.anchor, self.row_time = anchor, np.asarray(row_time, dtype=float)
+        self.wall = None
+        if lockstep and wall is not None and len(wall) and np.isfinite(wall).all():
+            self.wall = np.asarray(wall, dtype=float)
+            # the last cycle ends a typical cycle's wall time after it began
+            self.last_end = self.wall[-1] + (float(np.median(np.diff(self.wall))) if len(self.wall) > 1 else 0.0)
+
+    @classmethod
+    def of_run(cls, result: dict, info: dict, rows: dict, timing: dict, period: float) -> "Timeline":
+        n = len(rows["time"])
+        wall = timing.get("wall_clock")           # absent in recordings made before it was recorded
+        wall = None if wall is None else np.asarray(wall[:n], dtype=float)
+        lockstep = bool(info.get("lockstep", False))
+        if result.get("wall_clock_cycle0"):
+            anchor = _unix(result["wall_clock_cycle0"])
+        elif wall is not None and len(wall) and np.isfinite(wall[0]):    # a killed run
+            late = 0.0 if lockstep else float(np.nan_to_num(timing["wake_jitter_us"][0])) * 1e-6
+            anchor = float(wall[0]) - late
+        else:
+            anchor = _unix(info.get("wall_clock_start"))
+        return cls(anchor, rows["time"], wall, lockstep)
+
+    def of_cycle(self, k: int) -> float:
+        return self.anchor + float(self.row_time[k])
+
+    def of_wall(self, t: float) -> float:
+        if self.wall is None:                     # real time: the wall clock is the run's clock
+            return t
+        w, last = self.wall, len(self.wall) - 1
+        k = int(np.searchsorted(w, t, side="right")) - 1
+        if k < 0:                                 # before cycle 0: as far before it as on the wall clock
+            return self.anchor + float(self.row_time[0]) - (w[0] - t)
+        if k == last and t >= self.last_end:      # after the last cycle: at the wall clock's pace
+            return self.of_cycle(last) + (t - w[last])
+        return self.of_cycle(k)
 
 
 def _databases(exp) -> list:
@@ -117,7 +164,7 @@ def _databases(exp) -> list:
     return dbs
 
 
-def _frames(w, channel, put, log_path: Path, dbs) -> None:
+def _frames(w, channel, put, log_path: Path, dbs, line: Timeline) -> None:
     raw = channel("/can/raw", "crane_hil.CanFrame", json.dumps({
         "title": "CAN frame", "type": "object", "properties": {
             "id": {"type": "integer", "description": "arbitration id"}, "extended": {"type": "boolean"},
@@ -131,10 +178,10 @@ def _frames(w, channel, put, log_path: Path, dbs) -> None:
             props = {s.name: (s.unit or "-", (s.comment or s.name).split(".")[0]) for s in m.signals}
             decoded[m.frame_id] = (m, channel(f"/can/{m.name}", f"crane_hil.{m.name}", _schema(m.name, props)),
                                    f"/can/{m.name}")
-    for msg in can.LogReader(str(log_path)):
+    for msg in read_bus_log(log_path):
         if msg.is_error_frame:
             continue
-        t = msg.timestamp
+        t = line.of_wall(msg.timestamp)
         put(raw, "/can/raw", t, {"id": msg.arbitration_id, "extended": msg.is_extended_id, "rx": bool(msg.is_rx),
                                  "dlc": msg.dlc, "data": bytes(msg.data).hex()})
         hit = decoded.get(msg.arbitration_id)

@@ -34,6 +34,7 @@ from runtime.row import COLUMNS, PHASES, TIMING_COLUMNS, row_of
 
 
 _POLL, _CHECK, _CONTROLLER, _COMMAND, _OBSERVE = (TIMING_COLUMNS.index(p) for p in PHASES)
+_WALL = TIMING_COLUMNS.index("wall_clock")
 
 
 @dataclass(frozen=True)
@@ -88,13 +89,13 @@ class ControlProcess:
         self._sent: dict[int, tuple[float, int]] = {}   # command token -> (wall time sent, cycle)
         self._last_answered: int | None = None
         self._last_sent: int | None = None
-        self._t_start = time.monotonic()
+        self.t_start = time.monotonic()             # the events' t = 0
         self.t_cycle0: float | None = None         # time.monotonic() when cycle 0 began (timeseries time 0)
         self.window_max_jitter_us = 0.0             # for the progress display; reset by the reader
 
     # -- events ----------------------------------------------------------------
     def _event(self, kind: str, text: str) -> None:
-        ev = {"t": round(time.monotonic() - self._t_start, 4), "kind": kind, "text": text}
+        ev = {"t": round(time.monotonic() - self.t_start, 4), "kind": kind, "text": text}
         self.events.append(ev)
         if self.observer is not None:
             self.observer.on_event(kind, text)
@@ -295,6 +296,7 @@ class ControlProcess:
         self.t_cycle0 = time.monotonic()
         for k in range(n + 1):
             t0 = clock()
+            self.timing[k, _WALL] = time.time()
             r = self._check(time.monotonic(), running=True)
             self.timing[k, _CHECK] = (clock() - t0) * 1e6    # no poll phase: the answer wait polls (latency_us)
             self._control(k, r)
@@ -328,6 +330,7 @@ class ControlProcess:
         for k in range(n + 1):
             deadline = base + k * period
             now = wait_until(deadline, spin, clock)
+            timing[k, _WALL] = time.time()
             jit = (now - deadline) * 1e6
             timing[k, 1] = jit
             if jit > self.window_max_jitter_us:

@@ -184,6 +184,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
     run_dir.mkdir(parents=True, exist_ok=True)
     check_room(run_dir, exp.n_steps + 1)
     info = run_info(f"{type(bus).__name__} ({getattr(bus, 'channel_info', '')})", channel)
+    info.update(case=run.case, lockstep=run.lockstep)    # how to read the recording, even of a killed run
     try:
         (run_dir / "config.toml").write_text(to_toml(exp))
         (run_dir / "run_info.json").write_text(json.dumps(info, indent=2))
@@ -270,6 +271,8 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
         "run_info": info,
         # timeseries.csv's time 0 on the wall clock (UTC): its rows are at this + time
         "wall_clock_cycle0": wall_clock_of(proc.t_cycle0) if proc.t_cycle0 is not None else None,
+        # the events' t = 0 on the wall clock (UTC): the controller's start
+        "wall_clock_events_t0": wall_clock_of(proc.t_start),
     }
     if complete:
         m = metrics_of(exp, data)
