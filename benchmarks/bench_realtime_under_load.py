@@ -59,6 +59,9 @@ def one(tmp: Path, k: int, config: str | None, case: int) -> dict:
             "held_cycles": r.get("held_cycles"), "cycles": r.get("cycles"),
             "compute_max_ms": round((t.get("compute_us", {}).get("max") or 0) / 1e3, 1),
             "rig_overruns": rs.get("overruns"), "rig_watchdog_gap_ms": rs.get("watchdog_gap_ms"),
+            "rig_max_late_ms": rs.get("max_late_ms"), "rig_max_late_at_s": rs.get("max_late_at_s"),
+            "stop_cycle": None if r.get("complete") else r.get("cycles"),
+            "demoted": [x for x in (r.get("realtime") or []) + (rs.get("realtime") or []) if "normal" in str(x)][:2],
             "overshoot_mm": round(m["max_overshoot"] * 1e3, 2) if m else None,
             "sway_pp_deg": round(m["sway_peak_to_peak"], 4) if m else None}
 

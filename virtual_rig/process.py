@@ -71,6 +71,8 @@ class RigProcess:
         self.steps = 0
         self.ramp_steps = 0                 # lockstep: plant steps of a CiA 402 stop ramp (after the run)
         self.overruns = 0
+        self.max_late_s = 0.0                     # real time: the rig's longest wake-up lateness [s]
+        self.max_late_at_s = None                 # and when [s from the rig's start]
         self.syncs = 0
         # the cost of the last STEP_COST_SAMPLES plant steps only: a long run must not grow (locked) memory
         self.step_cost_ns: deque[int] = deque(maxlen=STEP_COST_SAMPLES)
@@ -271,6 +273,8 @@ class RigProcess:
                 now = wait_until(deadline, spin)
             if self._expired(t_start, now):
                 return
+            if now - deadline > self.max_late_s:       # where the host held the rig up most
+                self.max_late_s, self.max_late_at_s = now - deadline, now - t_start
             if now - deadline > period:
                 self.overruns += 1
                 if now - deadline > BEHIND_S and self._rt is not None and \
@@ -372,6 +376,8 @@ class RigProcess:
             "encoder_frames": self.encoder_frames,
             "encoder_rate_hz": round(self.encoder_frames / wall, 2) if wall > 0 else 0.0,
             "overruns": self.overruns,
+            "max_late_ms": round(self.max_late_s * 1e3, 2),
+            "max_late_at_s": None if self.max_late_at_s is None else round(self.max_late_at_s, 3),
             "step_cost_us_median": round(statistics.median(cost) / 1000, 2) if cost else None,
             "step_cost_us_p99": round(cost[int(0.99 * (len(cost) - 1))] / 1000, 2) if cost else None,
             "frames_accepted": 0, "frames_rejected": {}, "frames_lost": 0, "frames_resynced": 0,

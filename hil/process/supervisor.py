@@ -18,6 +18,7 @@ class Supervisor:
         """`safety`: hil.config.SafetyConfig; `period`: the control period [s]."""
         self.s, self.linkage, self.lockstep = safety, linkage, lockstep
         self.sensor_timeout = safety.sensor_timeout_periods * period   # [s]
+        self._stall = period / 2                                         # lateness noted as a stall [s]
         self.sway_limit = math.radians(safety.sway_limit_deg)           # [rad]
         self.max_sway_rate = math.radians(safety.max_sway_rate_deg_s)   # [rad/s]
         # quantisation slack of the plausibility check: two counts of any encoder finer than 5e-5 rad
@@ -29,22 +30,27 @@ class Supervisor:
         self._x_prev: tuple[int, float, float] | None = None   # (seq, trolley_position [m], t_sample [s]) last checked
         self._th_prev: tuple[int, float, float] | None = None  # (seq, sway_angle [rad], t_sample [s])
         self._implausible: str | None = None              # latched: one bad sample stops the run
+        self._away: list[list[float]] = []               # real time: [from, to] [s] the host held this loop up
 
     def check(self, r: Reading, now: float, running: bool, late: float = 0.0) -> str | None:
         """`running`: the drive must be ENABLED (a RUNNING cycle after the first). `late` [s]: how late
-        this cycle woke. A host that stalled the controller for that long has most likely stalled the
-        rig too, which then had no chance to answer: a sensor is silent only for the time the
-        controller was there to hear it."""
+        this cycle woke. A host that stalled the controller has most likely stalled the rig too, which
+        then had no chance to answer: a sensor is silent only for the time the controller was there to
+        hear it. That is the whole stall, not this cycle's lateness: the catch-up cycles after a
+        stall are less late each by a period while only their compute time passes."""
         s = self.s
         q, th = r.crank_angle, r.sway_angle
         if not self.lockstep:
+            self._note_away(now, late)
             for name, smp in (("encoder", q), ("PSD camera", th)):
-                age = smp.silence(now) - late
+                silence = smp.silence(now)
+                away = max(late, self._away_within(now - silence, now))
+                age = silence - away
                 if age > self.sensor_timeout:
                     what = "no answer to SYNC" if smp.sync_driven else "no valid frame"
                     why = f"; {smp.rejected_since}" if smp.rejected_since else ""
-                    if late > 0.0005:
-                        why = f"; the controller itself woke {late * 1e3:.1f} ms late, not counted" + why
+                    if away > 0.0005:
+                        why = f"; the host held the controller up for {away * 1e3:.1f} ms of it, not counted" + why
                     return (f"{name} silent: {what} for {age * 1e3:.1f} ms "
                             f"(limit {s.sensor_timeout_periods:g} control periods = {self.sensor_timeout * 1e3:.1f} ms){why}")
         if r.drive_state is DriveState.FAULT:
@@ -64,6 +70,22 @@ class Supervisor:
         if abs(th.value) > self.sway_limit:
             return f"sway_angle {math.degrees(th.value):.2f} deg beyond the limit +-{s.sway_limit_deg} deg"
         return None
+
+    def _note_away(self, now: float, late: float) -> None:
+        """The controller was away over [now - late, now]; overlapping stalls (a stall and its catch-up
+        cycles) are one interval. The last few are kept: a silence spans a few periods only."""
+        if late <= self._stall:                  # wake-up jitter: this cycle's own lateness covers it
+            return
+        a = self._away
+        if a and now - late <= a[-1][1]:
+            a[-1][0], a[-1][1] = min(a[-1][0], now - late), now
+        else:
+            a.append([now - late, now])
+            if len(a) > 8:
+                del a[0]
+
+    def _away_within(self, t0: float, t1: float) -> float:
+        return sum(max(0.0, min(b, t1) - max(a, t0)) for a, b in self._away)
 
     def _span(self, smp, prev_seq: int, prev_t: float) -> tuple[int, float]:
         """(frames, seconds) between two samples of one sensor, as the plant saw them.

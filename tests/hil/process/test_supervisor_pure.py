@@ -159,6 +159,27 @@ def test_a_controller_that_woke_late_does_not_blame_the_rig_for_the_time_it_was_
     assert sup().check(own, 0.0465, True).startswith("encoder silent: no valid frame for 6.5 ms")
 
 
+def test_the_catch_up_cycles_after_a_stall_do_not_blame_the_rig_either():
+    """A load-8 bench run (2026-12-22): the host held the controller 10.9 ms and the rig 13.3 ms at
+    once. The catch-up cycles that follow are each a period less late while only 0.1 ms passes: on
+    their own lateness alone the third one found the encoder 'silent 6.0 ms' and stopped the run."""
+    s = sup()
+    r = reading(t=0.040)                                  # the last frame before the stall
+    assert s.check(r, 0.0405, True, late=0.0001) is None
+    for j in range(12):                                   # cycles due at 41, 42, ... ms
+        now = 0.0519 + 0.0001 * j                         # the first woke 10.9 ms late
+        assert s.check(r, now, True, late=now - (0.041 + 0.001 * j)) is None, j
+    # the rig's frames never come again: from the controller's return it has 5 periods
+    for j in range(40):
+        now = 0.0531 + 0.001 * j
+        reason = s.check(r, now, True, late=0.00005)
+        if reason:
+            break
+    # the stall and its catch-up cycles (to 53.0 ms) are not counted; the 5 ms run from there
+    assert reason.startswith("encoder silent: no valid frame for 5.") and "held the controller up for 12.0 ms" in reason
+    assert 0.0569 < now < 0.0582
+
+
 def test_rejected_frames_are_named_in_a_silence_stop():
     r = reading(t=0.0)
     r.sway_angle.rejected_since = "frames of DBC message X arrive but are rejected (7 bad_crc since the last good one)"
