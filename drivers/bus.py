@@ -167,12 +167,19 @@ def describe(kw: dict) -> str:
 def open_bus(cfg: BusConfig = BusConfig(), warn=None) -> can.BusABC:
     """The bus `cfg` means; `warn(text)` gets the udp_multicast exposure warning (default: stderr)."""
     kw = resolve(cfg)
+    if kw["interface"] == "virtual":
+        raise BusError("interface 'virtual' is python-can's in-process bus: its frames never leave the process "
+                       "that sends them, and the rig and the controller are processes of their own; use crane_local "
+                       "(the default: this host's processes) or udp_multicast")
     if kw["interface"] == "udp_multicast":
         (warn or (lambda t: print(f"warning: {t}", file=sys.stderr, flush=True)))(UDP_WARNING)
     try:
         bus = can.Bus(**kw)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise BusError(f"cannot open CAN bus {describe(kw)}: {exc}") from exc
+    except TypeError as exc:          # an interface's own required arguments (vector, kvaser: channel; ...)
+        raise BusError(f"cannot open CAN bus {describe(kw)}: {exc}; give -c CHANNEL and the interface's own "
+                       "options with --bus-kwargs KEY=VALUE (python-can's documentation of that interface)") from exc
     if kw["interface"] == "udp_multicast":
         _grow_udp_buffer(bus)
     return bus

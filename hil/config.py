@@ -173,6 +173,8 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     data: dict = {}
     if path is not None:
         p = Path(path)
+        if p.is_dir():
+            raise ConfigError(f"config file {str(p)!r}: is a folder; give the TOML file in it")
         if not p.is_file():
             raise ConfigError(f"config file {str(p)!r}: no such file")
         try:

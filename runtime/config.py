@@ -107,3 +107,7 @@ class RecordingConfig:
             suffix = "." + name.rsplit(".", 2)[-2].lower()
         require(suffix in LOG_FORMATS, "recording.bus_log", name,
                 f"its extension must be one python-can's can.Logger writes: {', '.join(LOG_FORMATS)} (optionally + .gz)")
+        if suffix == ".mf4":
+            import importlib.util
+            require(importlib.util.find_spec("asammdf") is not None, "recording.bus_log", name,
+                    "MF4 needs the asammdf package: pip install 'crane-hil[mf4]'")

@@ -135,7 +135,9 @@ class Telemetry:
         if answer == b"ready":
             return child
         self.error = answer.decode(errors="replace").removeprefix("error ") or "publisher process ended"
-        self._warn(f"telemetry off: Zenoh did not start ({self.error}); the run goes on without it")
+        where = (f"config file {cfg.config_file!r}" if cfg.config_file else f"listen {listen!r}"
+                 + (f", connect {cfg.connect!r}" if cfg.connect else ""))
+        self._warn(f"telemetry off: Zenoh did not start on {where} ({self.error}); the run goes on without it")
         child.kill()
         child.wait()
         return None

@@ -45,6 +45,8 @@ def run(args) -> int:
     if len(cases) != 1:
         raise ConfigError(f"--case {args.case}: `hil control` runs one case; `hil demo --case all` runs them all")
     (case,) = cases
+    from drivers.device import measurement_model
+    measurement_model(exp)        # reads the device's files (DBC, EDS): a bad one is refused before the run folder
     run_dir = make_run_dir(Path(args.run_dir) if args.run_dir else default_run_dir(case),
                            unique=not args.run_dir, force=args.force)
     bus_cfg = bus_config_from_args(args)

@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from controller.errors import ConfigError
+from hil.commands.common import output_file
 
 
 def add_subparser(sub) -> None:
@@ -22,6 +23,8 @@ def run(args) -> int:
         import mcap  # noqa: F401
     except ImportError:
         raise ConfigError("hil export --mcap needs the mcap package: pip install 'crane-hil[mcap]'") from None
+    if args.out:
+        output_file(args.out, "--out")
     try:
         path, counts = export_mcap(Path(args.run_dir), Path(args.out) if args.out else None)
     except OSError as exc:

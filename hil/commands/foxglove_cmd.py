@@ -86,7 +86,14 @@ def run(args) -> int:
             payload = None                     # not JSON: counted as malformed by the bridge
         bridge.on_sample(str(s.key_expr), payload)
 
-    server = foxglove.start_server(name="crane-hil", host=args.host, port=args.port)
+    try:
+        server = foxglove.start_server(name="crane-hil", host=args.host, port=args.port)
+    except Exception as exc:             # foxglove-sdk raises its own error types (a busy port among them)
+        session.close()
+        if writer is not None:
+            writer.close()
+        raise ConfigError(f"cannot serve on ws://{args.host}:{args.port}: {exc} (another `hil foxglove`? "
+                          "choose another --port)") from None
     sub = session.declare_subscriber(key, on_sample)
     print(f"foxglove: serving {key} on ws://{args.host}:{server.port} (Foxglove: Open connection > "
           f"Foxglove WebSocket); Ctrl-C to stop", flush=True)

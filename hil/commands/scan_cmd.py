@@ -22,12 +22,12 @@ def add_subparser(sub) -> None:
 
 
 def run(args) -> int:
-    from hil.process.bringup import scan
+    from hil.process.bringup import load_dbcs, scan
     exp = config_from_args(args)
     dbcs = [Path(f) for f in args.dbc]
     if exp.device.dbc.file:
         dbcs.append(Path(exp.device.dbc.file))
-    dbcs.append(CRANE_DBC)
+    dbcs = load_dbcs([*dbcs, CRANE_DBC])        # before the bus: a DBC that cannot be read is refused
     bus_cfg = bus_config_from_args(args)
     kw = resolve(bus_cfg)
     bus = open_bus(bus_cfg)

@@ -37,7 +37,10 @@ def open_zenoh(args):
     except ConfigError:
         raise
     except Exception as exc:
-        raise ConfigError(f"cannot open a Zenoh session ({exc}); check --zenoh-connect/--zenoh-config") from None
+        where = (f"config file {cfg.config_file!r}" if cfg.config_file else
+                 f"connect {cfg.connect!r}" + (f", listen {args.zenoh_listen!r}" if args.zenoh_listen else ""))
+        raise ConfigError(f"cannot open a Zenoh session ({where}): {exc}; check --zenoh-connect/--zenoh-listen/"
+                          "--zenoh-config") from None
     key = args.key or cfg.key("**")
     try:
         zenoh.KeyExpr(key)

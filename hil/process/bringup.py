@@ -17,6 +17,7 @@ from pathlib import Path
 
 import can
 
+from controller.errors import ConfigError
 from controller.linkage import Linkage
 from drivers.device import DISABLE, DeviceError, DeviceSet, DriveState
 from runtime.realtime import wait_until
@@ -114,15 +115,21 @@ def dry_run_line(t: float, r, lk: Linkage, verdict: str) -> str:
 NMT = {0x00: "BOOT-UP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
 
 
-def scan(bus: can.BusABC, duration: float, dbc_files: list[Path], out=print) -> dict:
-    """Listen for `duration` s (sending nothing); print and return what was seen."""
+def load_dbcs(dbc_files: list[Path]) -> list:
+    """The DBC files as cantools databases; one that cannot be read or parsed is a ConfigError."""
     import cantools
     dbs = []
     for f in dbc_files:
         try:
             dbs.append(cantools.database.load_file(str(f)))
-        except Exception as exc:
-            out(f"scan: {f}: cannot be loaded ({exc}); decoding without it")
+        except Exception as exc:           # OSError, and cantools' parser raises several kinds
+            raise ConfigError(f"DBC {str(f)!r}: cannot be loaded ({type(exc).__name__}: {exc})") from None
+    return dbs
+
+
+def scan(bus: can.BusABC, duration: float, dbs: list, out=print) -> dict:
+    """Listen for `duration` s (sending nothing); print and return what was seen. `dbs`: cantools
+    databases to decode with (load_dbcs)."""
     seen: dict[tuple[int, bool], dict] = {}
     mux_cache: dict = {}
     errors = 0

@@ -3,7 +3,7 @@ import can
 import pytest
 
 from controller.errors import ConfigError
-from drivers.bus import BusConfig, open_bus, resolve, vcan0_present
+from drivers.bus import BusConfig, BusError, open_bus, resolve, vcan0_present
 from tests.helpers import RawLink
 from drivers.protocol_v1.codec import Codec, EncoderFrame
 
@@ -93,8 +93,10 @@ def test_a_can_logger_command_line_means_the_same_bus_here_and_round_trips_to_a_
     kw = resolve(cfg)
     again = resolve(bus_config_from_args(build_parser().parse_args(["control", *bus_argv(kw)])))
     assert again == kw                                          # a child process opens exactly this bus
-    bus = open_bus(cfg)                                         # and python-can opens it
+    bus = can.Bus(**kw)                                         # and python-can opens it
     bus.shutdown()
+    with pytest.raises(BusError, match="in-process bus"):       # where no other process can hear it
+        open_bus(cfg)
 
 
 def test_the_old_bus_opt_spelling_still_works_with_a_deprecation_warning():

@@ -44,6 +44,15 @@ def crashed_folder(tmp_path, result_text):
     (["sweep", "-n", "0"], "argument -n: invalid count"),
     (["scan", "-i", "udp_multicast", "--bus-kwargs", "port=99999"], "Port config must be inside 0-65535 range"),
     (["export", "/", "--mcap", "--out", "/proc/x.mcap"], "not a run folder"),
+    # each of these was a traceback or a misleading message (issue 20.4)
+    (["scan", "-i", "virtual", "--duration", "1"], "interface 'virtual' is python-can's in-process bus"),
+    (["scan", "-i", "vector", "--duration", "1"], "cannot open CAN bus vector"),
+    (["scan", "-i", "kvaser", "--duration", "1"], "cannot open CAN bus kvaser"),
+    (["scan", "-i", "socketcand", "--duration", "1"], "socketcand"),
+    (["export", "/tmp", "--mcap", "--out", "/nonexistent-folder/x.mcap"], "folder /nonexistent-folder does not exist"),
+    (["config", "show", "--config", "/tmp"], "is a folder; give the TOML file in it"),
+    (["scan", "--dbc", "/etc/hostname", "--duration", "1"], "DBC '/etc/hostname': cannot be loaded"),
+    (["scan", "--dbc", "/nonexistent.dbc", "--duration", "1"], "DBC '/nonexistent.dbc': cannot be loaded"),
 ])
 def test_bad_arguments(argv, words):
     r = hil(*argv)
@@ -91,3 +100,35 @@ def test_a_setting_that_would_disable_a_safety_check_is_refused(tmp_path, text, 
     p.write_text(text + "\n")
     r = hil("config", "show", "--config", str(p))
     assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_bad_dbc_is_refused_before_the_run_folder_is_made(tmp_path):
+    (tmp_path / "bad.dbc").write_text("BO_ this is not a DBC\n")
+    (tmp_path / "c.toml").write_text('[device]\nsway_sensor = "dbc"\n[device.dbc]\nfile = "bad.dbc"\nmessage = "PSD"\n'
+                                     'angle_signal = "Angle"\n')
+    run = tmp_path / "run"
+    r = hil("control", "--case", "5", "--config", str(tmp_path / "c.toml"), "--run-dir", str(run), "--no-telemetry")
+    assert r.returncode == 2 and "not a valid DBC" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not run.exists()
+
+
+def test_an_mf4_recording_without_asammdf_names_the_extra(tmp_path):
+    import importlib.util
+    (tmp_path / "c.toml").write_text('[recording]\nbus_log = "bus.mf4"\n')
+    r = hil("config", "show", "--config", str(tmp_path / "c.toml"))
+    if importlib.util.find_spec("asammdf") is None:
+        assert r.returncode == 2 and "pip install 'crane-hil[mf4]'" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    else:
+        assert r.returncode == 0, r.stderr
+
+
+def test_foxglove_on_a_busy_port_names_it(tmp_path):
+    import socket
+    pytest.importorskip("foxglove")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        busy = s.getsockname()[1]
+        r = hil("foxglove", "--port", str(busy), "--duration", "2", "--zenoh-connect", "tcp/127.0.0.1:1")
+    assert r.returncode == 2 and f"cannot serve on ws://127.0.0.1:{busy}" in r.stderr and "Traceback" not in r.stderr, \
+        r.stderr
