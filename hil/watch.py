@@ -19,6 +19,104 @@ def sample_kind(key: str) -> str:
     return "rig/state" if key.endswith("/rig/state") else key.rsplit("/", 1)[-1]
 
 
+class Feed:
+    """Telemetry samples in as Zenoh delivers them, out in order and once each (`emit(key, payload)`).
+
+    A viewer that joins a run late, or is connected only after the run began, asks the publishers'
+    caches for the run's history (hil/commands/watch_cmd.py). That history can arrive after the live
+    samples that followed it, and repeats some of them. So each run's rows go out in cycle order and
+    its events in `seq` order; a gap is held for `hold_s` (its history may still come), then counted
+    in `missed` and passed; duplicates are dropped. `put()` returns True when a run was first seen
+    past its start, i.e. when the caller should fetch the history."""
+
+    def __init__(self, emit, hold_s: float = 2.0, remember: int = 100_000):
+        self.emit, self.hold_s = emit, hold_s
+        self._next: dict[tuple, int] = {}          # (kind, run, process) -> next sequence number due
+        self._held: dict[tuple, list] = {}         # ... -> [(seq, n, key, payload, arrival)] out of order
+        self._seen: set = set()
+        self._seen_order: collections.deque = collections.deque()
+        self._remember = remember
+        self.missed = 0                            # rows and events that never came
+        self.duplicates = 0
+        self.joined_at: dict[str, int] = {}        # run -> first cycle seen, where that was not 0
+
+    @staticmethod
+    def _sequence(kind: str, payload) -> tuple | None:
+        """(stream, first sequence number, count) of an ordered message, else None."""
+        if not isinstance(payload, dict) or invalid_sample(kind, payload) is not None:
+            return None
+        if kind == "telemetry":
+            rows = payload["rows"]
+            return ("telemetry", payload.get("run"), None), rows[0][0], len(rows)
+        if kind == "events" and isinstance(payload.get("seq"), int):
+            return ("events", payload.get("run"), payload.get("process")), payload["seq"], 1
+        return None
+
+    def put(self, key: str, payload, raw: bytes, now: float) -> bool:
+        digest = hash((key, raw))
+        if digest in self._seen:
+            self.duplicates += 1
+            return False
+        self._seen.add(digest)
+        self._seen_order.append(digest)
+        if len(self._seen_order) > self._remember:
+            self._seen.discard(self._seen_order.popleft())
+        seq = self._sequence(sample_kind(key), payload)
+        if seq is None:
+            self.emit(key, payload)
+            return False
+        stream, first, n = seq
+        late_start = stream not in self._next and first > 0
+        due = self._next.setdefault(stream, 0)
+        if first + n <= due:                       # all of it came already
+            self.duplicates += 1
+            return False
+        if first > due:
+            self._held.setdefault(stream, []).append((first, n, key, payload, now))
+            self._held[stream].sort(key=lambda h: h[0])
+            return late_start
+        self._out(stream, key, payload, first, n, due)
+        self._drain(stream)
+        return late_start
+
+    def _out(self, stream, key, payload, first, n, due) -> None:
+        if first < due and stream[0] == "telemetry":          # overlaps what went out: the new rows only
+            payload = {**payload, "rows": payload["rows"][due - first:]}
+        self.emit(key, payload)
+        self._next[stream] = first + n
+
+    def _drain(self, stream, now: float | None = None) -> None:
+        held = self._held.get(stream, [])
+        while held:
+            first, n, key, payload, t = held[0]
+            due = self._next[stream]
+            if first + n <= due:
+                held.pop(0)
+                self.duplicates += 1
+            elif first <= due:
+                held.pop(0)
+                self._out(stream, key, payload, first, n, due)
+            elif now is not None and now - t >= self.hold_s:   # waited long enough: that part never comes
+                held.pop(0)
+                if stream[0] == "telemetry" and due == 0:
+                    self.joined_at[str(stream[1])] = first
+                else:
+                    self.missed += first - due
+                self._out(stream, key, payload, first, n, first)
+            else:
+                break
+
+    def flush(self, now: float) -> None:
+        """Pass the gaps held longer than hold_s (call a few times a second)."""
+        for stream in list(self._held):
+            self._drain(stream, now)
+
+    def summary(self) -> str:
+        joined = ", ".join(f"run {r} at cycle {c}" for r, c in self.joined_at.items())
+        return (f"{self.missed} missed, {self.duplicates} duplicates dropped"
+                + (f"; joined {joined} (before that: older than the publishers' history)" if joined else ""))
+
+
 class WatchState:
     def __init__(self, window_s: float = 2.0):
         self.alive: dict[str, bool] = {}

@@ -3,6 +3,7 @@ telemetry over Zenoh, the recording. Part of the experiment's TOML ([realtime], 
 validated once."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from controller.errors import require
@@ -65,6 +66,7 @@ class TelemetryConfig:
     timing_period_s: float = 1.0
     rig_state_period_s: float = 0.1
     queue_size: int = 100_000
+    history_s: float = 60.0                      # each publisher keeps this much for late joiners (0: none)
     status_includes_config: bool = True          # false: the status queryables do not hand out the configuration
 
     def __post_init__(self) -> None:
@@ -82,6 +84,16 @@ class TelemetryConfig:
         require(self.timing_period_s > 0 and self.rig_state_period_s > 0, "telemetry periods",
                 (self.timing_period_s, self.rig_state_period_s), "must be > 0 s")
         require(self.queue_size >= 100, "telemetry.queue_size", self.queue_size, "must be >= 100")
+        require(0.0 <= self.history_s <= 3600.0, "telemetry.history_s", self.history_s,
+                "must be in [0, 3600] s (the publisher holds it in memory)")
+
+    def cache_samples(self, name: str) -> int:
+        """How many messages of `name` (runtime.telemetry.PUBLISHED) make history_s."""
+        period = {"telemetry": self.batch_ms / 1000.0, "timing": self.timing_period_s,
+                  "rig/state": self.rig_state_period_s}.get(name)
+        if period is None:                       # events: all of them (a run has tens)
+            return 10_000
+        return int(math.ceil(self.history_s / period)) + 2
 
     def key(self, *parts: str) -> str:
         return "/".join((self.key_prefix, self.rig_name, *parts))

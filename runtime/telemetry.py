@@ -107,6 +107,7 @@ class Telemetry:
         self._status = status
         self.error: str | None = None
         self.messages = 0
+        self._event_seq = 0
         self.rows = 0
         self.put_errors = 0
         self.close_timed_out = False
@@ -151,8 +152,10 @@ class Telemetry:
         self.worker.offer((0, k, row, saturated))
 
     def event(self, kind: str, text: str, **extra) -> None:
-        self.worker.offer((1, {"t_wall": time.time(), "process": self.process, "run": self.run_id, "kind": kind,
-                               "text": text, **extra}))
+        # seq: this process's events are numbered from 0, so a viewer knows it has every one, in order
+        self.worker.offer((1, {"t_wall": time.time(), "process": self.process, "run": self.run_id,
+                               "seq": self._event_seq, "kind": kind, "text": text, **extra}))
+        self._event_seq += 1
 
     def timing(self, figures) -> None:
         """`figures`: a dict, or a callable returning one (evaluated in the worker thread)."""

@@ -29,6 +29,22 @@ def _put(pub, payload) -> None:
         pass
 
 
+def _publisher(session, cfg: TelemetryConfig, name: str):
+    """zenoh-ext's advanced publisher: its cache holds the last history_s for late joiners (`hil watch`
+    and the Foxglove bridge ask it: hil/commands/watch_cmd.py), sequence numbers and a heartbeat let
+    subscribers detect and recover what they missed, and a liveliness token announces it. Its samples
+    are plain puts: any Zenoh subscriber reads them."""
+    import zenoh
+    import zenoh.ext as zx
+    key = cfg.key(*name.split("/"))
+    if cfg.history_s <= 0:
+        return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
+    return zx.declare_advanced_publisher(session, key, congestion_control=zenoh.CongestionControl.DROP,
+                                         cache=zx.CacheConfig(max_samples=cfg.cache_samples(name)),
+                                         sample_miss_detection=zx.MissDetectionConfig(heartbeat=0.5),
+                                         publisher_detection=True)
+
+
 def main() -> int:
     import zenoh
     header = json.loads(sys.stdin.buffer.readline())   # binary from the start: frames follow
@@ -36,9 +52,7 @@ def main() -> int:
     latest_status = [json.dumps({"process": header["process"], "state": "STARTING"}).encode()]
     try:
         session = zenoh.open(zenoh_config(cfg, header["listen"]))
-        pubs = {name.encode(): session.declare_publisher(cfg.key(*name.split("/")),
-                                                         congestion_control=zenoh.CongestionControl.DROP)
-                for name in PUBLISHED}
+        pubs = {name.encode(): _publisher(session, cfg, name) for name in PUBLISHED}
         token = session.liveliness().declare_token(cfg.key("alive", header["process"]))
 
         status_key = header["status_key"]

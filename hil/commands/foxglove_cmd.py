@@ -6,7 +6,6 @@ Channels: /crane/row (one message per control cycle, JSON Schema with units), /c
 """
 from __future__ import annotations
 
-import json
 import signal
 import sys
 import threading
@@ -14,7 +13,7 @@ import time
 
 from controller.errors import ConfigError
 from hil.commands.common import ip_host, output_file, port
-from hil.commands.watch_cmd import add_zenoh_options, open_zenoh
+from hil.commands.watch_cmd import Subscription, add_zenoh_options, open_zenoh
 from hil.watch import sample_kind
 from runtime.row import row_schema
 from runtime.telemetry import invalid_sample
@@ -79,13 +78,6 @@ def run(args) -> int:
     bridge = Bridge(foxglove, cfg.key(""))
     writer = foxglove.open_mcap(args.mcap, allow_overwrite=True) if args.mcap else None
 
-    def on_sample(s):
-        try:
-            payload = json.loads(s.payload.to_bytes())
-        except ValueError:
-            payload = None                     # not JSON: counted as malformed by the bridge
-        bridge.on_sample(str(s.key_expr), payload)
-
     try:
         server = foxglove.start_server(name="crane-hil", host=args.host, port=args.port)
     except Exception as exc:             # foxglove-sdk raises its own error types (a busy port among them)
@@ -94,7 +86,7 @@ def run(args) -> int:
             writer.close()
         raise ConfigError(f"cannot serve on ws://{args.host}:{args.port}: {exc} (another `hil foxglove`? "
                           "choose another --port)") from None
-    sub = session.declare_subscriber(key, on_sample)
+    sub = Subscription(session, key, bridge.on_sample)    # from the run's start: history, in order, once each
     print(f"foxglove: serving {key} on ws://{args.host}:{server.port} (Foxglove: Open connection > "
           f"Foxglove WebSocket); Ctrl-C to stop", flush=True)
     end = time.monotonic() + args.duration if args.duration else None
@@ -103,15 +95,18 @@ def run(args) -> int:
     try:
         while (end is None or time.monotonic() < end) and not stop.is_set():
             stop.wait(0.2)
+            sub.poll()
     except KeyboardInterrupt:
         pass
     finally:
         sub.undeclare()
+        sub.finish()
         session.close()
         server.stop()
         if writer is not None:
             writer.close()
         signal.signal(signal.SIGTERM, old)
     print("foxglove: served " + (", ".join(f"{t} {n}" for t, n in sorted(bridge.counts.items())) or "nothing")
-          + (f"; dropped {bridge.malformed} malformed messages" if bridge.malformed else ""), flush=True)
+          + (f"; dropped {bridge.malformed} malformed messages" if bridge.malformed else "")
+          + f"; {sub.summary()}", flush=True)
     return 0

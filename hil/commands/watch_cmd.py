@@ -10,7 +10,7 @@ from controller.errors import ConfigError
 from runtime.config import TelemetryConfig
 from runtime.telemetry import zenoh_config
 from hil.commands.common import seconds
-from hil.watch import WatchState, flat_lines, raw_line
+from hil.watch import Feed, WatchState, flat_lines, raw_line
 
 DEFAULT_CONNECT = f"{TelemetryConfig.listen},{TelemetryConfig.rig_listen}"
 
@@ -50,6 +50,74 @@ def open_zenoh(args):
     return session, cfg, key
 
 
+class Subscription:
+    """A zenoh-ext advanced subscriber on `key`, feeding a hil.watch.Feed: history from the publishers'
+    caches for a late joiner, misses reported (and recovered from the caches) by sequence number.
+
+    zenoh 1.10 delivers that history to a subscriber declared after the publisher, but one that was
+    waiting before the publisher came up (a viewer started before the run) got its samples only from
+    where the connection stood: 0.31-0.39 s into the run in 3 of 3 tries here (and 1 of 3
+    declared only once the publisher's liveliness token came). So when the Feed sees a
+    run first past its start, `rejoin()` declares the subscriber again, now after the publisher,
+    and the Feed drops what comes twice. Call `poll()` from the main thread a few times a second."""
+
+    def __init__(self, session, key: str, emit, hold_s: float = 2.0):
+        import zenoh.ext as zx
+        self._zx, self.session, self.key = zx, session, key
+        self.feed = Feed(emit, hold_s)
+        self.zenoh_misses = 0                     # samples the publishers' sequence numbers say we missed
+        self._lock = threading.Lock()
+        self._want_rejoin = False
+        self._sub = self._miss = None
+        self._declare()
+
+    def _declare(self) -> None:
+        zx = self._zx
+        old = (self._sub, self._miss)
+        self._sub = zx.declare_advanced_subscriber(self.session, self.key, self._on_sample,
+                                                   history=zx.HistoryConfig(detect_late_publishers=True),
+                                                   recovery=zx.RecoveryConfig(heartbeat=True))
+        self._miss = self._sub.sample_miss_listener(self._on_miss)
+        for h in old:
+            if h is not None:
+                h.undeclare()
+
+    def _on_miss(self, miss) -> None:
+        with self._lock:
+            self.zenoh_misses += miss.nb
+
+    def _on_sample(self, s) -> None:
+        raw = s.payload.to_bytes()
+        try:
+            payload = json.loads(raw)
+        except ValueError:
+            payload = {"undecodable": raw.hex()}
+        with self._lock:                          # Zenoh calls back from several threads
+            if self.feed.put(str(s.key_expr), payload, raw, time.monotonic()):
+                self._want_rejoin = True
+
+    def poll(self) -> None:
+        with self._lock:
+            self.feed.flush(time.monotonic())
+            rejoin, self._want_rejoin = self._want_rejoin, False
+        if rejoin:
+            self._declare()
+
+    def finish(self) -> None:
+        """Pass everything still held (counted as missed): nothing received is left unshown."""
+        with self._lock:
+            self.feed.flush(float("inf"))
+
+    def summary(self) -> str:
+        with self._lock:
+            return f"{self.feed.summary()}; {self.zenoh_misses} reported missing by Zenoh"
+
+    def undeclare(self) -> None:
+        for h in (self._miss, self._sub):
+            if h is not None:
+                h.undeclare()
+
+
 def parse_udp(target: str) -> tuple[str, int]:
     host, sep, port = target.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -84,26 +152,27 @@ def run(args) -> int:
     state = WatchState()
     lock = threading.Lock()
 
-    def on_sample(s):
-        k = str(s.key_expr)
-        try:
-            payload = json.loads(s.payload.to_bytes())
-        except ValueError:
-            payload = {"undecodable": s.payload.to_bytes().hex()}
+    def on_sample(k, payload):          # in order and once each (hil.watch.Feed), under the Feed's lock
         if args.flat:
             if k.endswith("/telemetry"):
-                with lock:      # Zenoh calls back from several threads: one whole line at a time
-                    for line in flat_lines(payload):
-                        if udp:
-                            udp[0].sendto(line.encode(), udp[1])
-                        else:
-                            print(line, flush=True)
+                for line in flat_lines(payload):
+                    if udp:
+                        udp[0].sendto(line.encode(), udp[1])
+                    else:
+                        print(line, flush=True)
         elif args.raw:
-            with lock:          # Zenoh calls back from several threads: one whole line at a time
-                print(raw_line(k, payload), flush=True)
+            print(raw_line(k, payload), flush=True)
         else:
             with lock:
                 state.on_sample(k, payload)
+
+    def on_status(s):                   # a status queryable's answer: the latest state, not a stream
+        try:
+            payload = json.loads(s.payload.to_bytes())
+        except ValueError:
+            return
+        with lock:
+            state.on_sample(str(s.key_expr), payload)
 
     def on_live(s):
         k, alive = str(s.key_expr), s.kind == zenoh.SampleKind.PUT
@@ -117,7 +186,7 @@ def run(args) -> int:
                 state.on_liveliness(k, alive)
 
     session, cfg, key = open_zenoh(args)
-    sub = session.declare_subscriber(key, on_sample)
+    sub = Subscription(session, key, on_sample)
     live = session.liveliness().declare_subscriber(key, on_live, history=True)
     if not (args.raw or args.flat):
         print(f"watching {key} via {args.zenoh_config or args.zenoh_connect} (Ctrl-C to stop)", flush=True)
@@ -128,13 +197,14 @@ def run(args) -> int:
     try:
         while end is None or time.monotonic() < end:
             time.sleep(0.25)
+            sub.poll()
             if not (args.raw or args.flat) and time.monotonic() >= next_query:
                 # ask the status queryables: a watcher that joins late learns the state at once
                 next_query = time.monotonic() + 2.0
                 try:
                     for reply in session.get(status_key, timeout=0.5):
                         if reply.ok is not None and str(reply.ok.key_expr).endswith("/status"):
-                            on_sample(reply.ok)
+                            on_status(reply.ok)
                 except Exception:      # a query that fails is retried at the next refresh
                     pass
             if not (args.raw or args.flat):
@@ -147,8 +217,11 @@ def run(args) -> int:
         pass
     finally:
         sub.undeclare()
+        sub.finish()
+        report = sub.summary()
         live.undeclare()
         session.close()
+    print(f"watch: {report}", file=sys.stderr, flush=True)
     if not (args.raw or args.flat) and not tty:
         print(state.render())
     return 0

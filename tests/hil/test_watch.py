@@ -74,7 +74,14 @@ def test_watch_raw_started_before_and_after_the_controller(start_process, host_b
     cycles_late = [row[0] for r in late for row in r["payload"]["rows"]]
     assert cycles_first == list(range(15001))          # started before: every cycle
     assert len({r["payload"]["run"] for r in first + late}) == 1     # one publisher's run id on every batch
-    assert cycles_late[0] > 0 and cycles_late[-1] == 15000 and cycles_late == list(range(cycles_late[0], 15001))
+    # started 2 s into the run: the publishers' history gives it the run from cycle 0, in order, once
+    assert cycles_late == list(range(15001))
+    events = json.loads((tmp_path / "run" / "result.json").read_text())["events"]
+    for w in (before, after):
+        got = [r["payload"] for r in raw_records(w) if r["key"] == "hil/crane1/events"
+               and r["payload"]["process"] == "control"]
+        assert [e["seq"] for e in got] == list(range(len(got)))                  # every one, in order, once
+        assert [(e["kind"], e["text"]) for e in got] == [(e["kind"], e["text"]) for e in events]
     gone = [r for r in raw_records(after) if r["key"] == "hil/crane1/alive/control" and r.get("liveliness")]
     assert [r["liveliness"] for r in gone] == ["PUT", "DELETE"]
 
@@ -107,9 +114,10 @@ def test_watch_flat_over_udp_and_the_foxglove_bridge_carry_every_cycle(start_pro
         pass
     cfg = tmp_path / "c.toml"
     cfg.write_text("[trajectory]\nduration = 6.0\n")
+    # the run starts at once: the viewers, waiting since before, connect only when Zenoh retries
+    # (0.2-1 s later, a third of this lockstep run): the history gives them the rest
     ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(tmp_path / "run"),
                         "--config", str(cfg), "--zenoh-listen", f"tcp/127.0.0.1:{cp}")
-    time.sleep(2.0)                                   # both subscribers have joined before the run starts
     rig = start_process("rig", *bus_args[0], "--lockstep", "--zenoh-listen", f"tcp/127.0.0.1:{rp}")
     got = []
     end = time.monotonic() + 300
@@ -131,6 +139,39 @@ def test_watch_flat_over_udp_and_the_foxglove_bridge_carry_every_cycle(start_pro
         rows = [json.loads(m.data) for _, ch, m in mcap_reader.make_reader(f).iter_messages() if ch.topic == "/crane/row"]
     assert [r["cycle"] for r in rows] == list(range(6001))
     assert rows[100]["current_cmd"] == got[100]["current_cmd"]
+
+
+def test_the_feed_puts_history_that_comes_after_the_live_rows_back_in_order_once():
+    from hil.watch import Feed
+    out = []
+    f = Feed(lambda k, p: out.append((k, p)), hold_s=2.0)
+
+    def put(k0, n, now, run="r1"):
+        m = {**msg(k0, n), "run": run}
+        return f.put("hil/crane1/telemetry", m, json.dumps(m).encode(), now)
+
+    assert put(30, 10, 0.0) is True                 # a run first seen at cycle 30: fetch its history
+    assert out == []                                # held: its start may still come
+    assert put(40, 10, 0.1) is False
+    assert put(0, 10, 0.2) is False                 # the history, after the live rows
+    assert put(10, 20, 0.2) is False
+    assert put(20, 20, 0.3) is False                # overlaps: only the rows not yet out
+    assert put(40, 10, 0.3) is False                # a whole duplicate
+    cycles = [r[0] for _, p in out for r in p["rows"]]
+    assert cycles == list(range(50)) and f.missed == 0 and f.duplicates == 2
+    assert put(60, 5, 1.0) is False                 # 50-59 never come: held 2 s, then counted
+    f.flush(2.9)
+    assert [r[0] for r in out[-1][1]["rows"]] != list(range(60, 65))
+    f.flush(3.0)
+    assert [r[0] for r in out[-1][1]["rows"]] == list(range(60, 65)) and f.missed == 10
+    assert put(5, 3, 3.1, run="r2") is True         # another run: its own sequence
+    f.flush(5.2)
+    assert f.joined_at == {"r2": 5} and "joined run r2 at cycle 5" in f.summary()
+    ev = {"process": "control", "kind": "state", "text": "RUNNING", "run": "r1", "seq": 1}
+    f.put("hil/crane1/events", ev, json.dumps(ev).encode(), 6.0)
+    ev0 = {**ev, "text": "STARTING", "seq": 0}
+    f.put("hil/crane1/events", ev0, json.dumps(ev0).encode(), 6.1)
+    assert [p["text"] for k, p in out if k.endswith("/events")] == ["STARTING", "RUNNING"]
 
 
 def _bad(**over):
