@@ -78,6 +78,8 @@ def invalid_sample(kind: str, payload) -> str | None:
                     and r[0] > last and isinstance(r[-1], bool) and all(_number(v) for v in r[1:-1])):
                 return "telemetry: a row is not [cycle (increasing), finite numbers..., saturated]"
             last = r[0]
+        if "t0" in payload and not _number(payload["t0"]):
+            return "telemetry: t0 must be a finite number"
         return None
     if kind in ("timing", "status") and not isinstance(payload.get("process"), str):
         return f"{kind}: no process"
@@ -164,6 +166,11 @@ class Telemetry:
     def rig_state(self, state: dict) -> None:
         self.worker.offer((3, state))
 
+    def anchor(self, wall_clock_cycle0: float) -> None:
+        """Cycle 0 on the wall clock [UNIX s]: every later row batch carries it as `t0`, so a viewer
+        puts each row at t0 + its time (the run folder's timeline: hil/offline/mcap_export.py)."""
+        self.worker.offer((4, wall_clock_cycle0))
+
     # -- the worker thread -----------------------------------------------------------
     def _publish(self, items: list) -> None:
         """Frames to the publisher: rows as packed doubles (cheap here: the GIL is shared with the
@@ -185,8 +192,10 @@ class Telemetry:
             elif kind == 2:
                 fig = it[1]() if callable(it[1]) else it[1]     # computed here, off the cycle
                 frames.append(_json_frame("timing", {"process": self.process, "run": self.run_id, **fig}))
-            else:
+            elif kind == 3:
                 frames.append(_json_frame("rig/state", {"run": self.run_id, **it[1]}))
+            else:
+                frames.append(_json_frame("anchor", it[1]))
         n_msgs = len(frames) + -(-n_rows // MAX_ROWS_PER_MESSAGE)
         if n_rows:
             data = rows.tobytes()

@@ -67,6 +67,7 @@ def main() -> int:
     print("ready", flush=True)
     inp = sys.stdin.buffer
     tele = pubs[b"telemetry"]
+    anchor: dict = {}                            # {"t0": cycle 0 on the wall clock}, once the run has it
     while True:
         head = inp.read(5)
         if len(head) < 5:
@@ -81,12 +82,14 @@ def main() -> int:
             rows = [[int(flat[i]), *flat[i + 1:i + ROW_WIDTH - 1], bool(flat[i + ROW_WIDTH - 1])]
                     for i in range(0, len(flat), ROW_WIDTH)]
             for j in range(0, len(rows), MAX_ROWS_PER_MESSAGE):
-                _put(tele, json.dumps({"v": SCHEMA_VERSION, "run": header["run"], "columns": TELEMETRY_COLUMNS,
+                _put(tele, json.dumps({"v": SCHEMA_VERSION, "run": header["run"], **anchor, "columns": TELEMETRY_COLUMNS,
                                        "rows": rows[j:j + MAX_ROWS_PER_MESSAGE]}))
             continue
         name, _, payload = body.partition(b"\t")
         if name == b"status":
             latest_status[0] = payload
+        elif name == b"anchor":
+            anchor["t0"] = json.loads(payload)
         elif name in pubs:
             _put(pubs[name], payload)
     queryable.undeclare()

@@ -30,16 +30,56 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _nullable(props: dict) -> dict:
+    return {"type": "object", "properties": {k: {"type": ["number", "null"], "unit": "us"} for k in props}}
+
+
+# the JSON Schemas of the known keys (docs/telemetry.md's table): every channel is advertised with
+# its schema when the bridge starts, so a client connected before the run gets its first message too
+SCHEMAS = {
+    "/crane/timing": {"title": "crane_hil.Timing", "type": "object", "properties": {
+        "process": {"type": "string"}, "run": {"type": "string"}, "cycle": {"type": "integer"},
+        "cycles": {"type": "integer"}, "state": {"type": "string"},
+        "wake_jitter_us": _nullable(("median", "p99", "max")), "compute_us": _nullable(("median", "max")),
+        "latency_us": _nullable(("median", "max")),
+        **{k: {"type": ["integer", "null"]} for k in ("overruns_total", "frames_rejected_total", "frames_lost_total",
+                                                      "error_frames_total")}}},
+    "/crane/event": {"title": "crane_hil.Event", "type": "object", "properties": {
+        "t_wall": {"type": "number", "unit": "s", "description": "UNIX time of the event [s]"},
+        "process": {"type": "string"}, "run": {"type": "string"}, "seq": {"type": "integer"},
+        "kind": {"type": "string"}, "text": {"type": "string"}, "state": {"type": ["string", "null"]},
+        "cycle": {"type": ["integer", "null"]}}},
+    "/rig/state": {"title": "crane_hil.RigState", "type": "object", "properties": {
+        "t": {"type": "number", "unit": "s"}, "trolley_position": {"type": "number", "unit": "m"},
+        "sway_angle": {"type": "number", "unit": "rad"}, "crank_angle": {"type": "number", "unit": "rad"},
+        "current": {"type": "number", "unit": "A"}, "drive_state": {"type": "string"}, "fault_code": {"type": "string"},
+        "overruns": {"type": "integer"}, "plant_steps": {"type": "integer"}, "run": {"type": "string"}}},
+}
+
+
 class Bridge:
-    """Zenoh samples in, Foxglove channel messages out (one channel per kind of key)."""
+    """Zenoh samples in, Foxglove channel messages out (one channel per kind of key). Log times are
+    the messages' own: a row at the run's t0 + its time, timing at its cycle's time, an event at its
+    cycle's time (or its t_wall before the run), the run folder's one timeline; the rig's state
+    when it arrives."""
 
     def __init__(self, foxglove, prefix: str):
         self.fg, self.prefix = foxglove, prefix.rstrip("/*")
         self.row = foxglove.Channel("/crane/row", schema=row_schema())
-        self._channels: dict[str, object] = {}
+        self._channels: dict[str, object] = {t: foxglove.Channel(t, schema=sch) for t, sch in SCHEMAS.items()}
         self.counts: dict[str, int] = {}
         self.malformed = 0                # messages on the key that are not ours: counted, never served
         self._lock = threading.Lock()
+        self._clock: dict[str, tuple[float, float]] = {}   # run -> (t0 [UNIX s], period [s])
+
+    def _time_of(self, payload: dict) -> int | None:
+        """A timing or event message's log time [ns]: its cycle on its run's timeline, if known."""
+        clock = self._clock.get(str(payload.get("run")))
+        cycle = payload.get("cycle")
+        if clock and isinstance(cycle, int) and cycle >= 0:
+            return int(round((clock[0] + cycle * clock[1]) * 1e9))
+        t = payload.get("t_wall")
+        return int(round(t * 1e9)) if isinstance(t, (int, float)) else None
 
     def _channel(self, topic: str):
         ch = self._channels.get(topic)
@@ -55,12 +95,17 @@ class Bridge:
                 return
             if sub == "telemetry":
                 cols = payload.get("columns") or []
+                t0 = payload.get("t0")
                 for r in payload.get("rows") or []:
-                    self.row.log(dict(zip(cols, r)))
+                    row = dict(zip(cols, r))
+                    if t0 is not None and row["cycle"] > 0:
+                        self._clock[str(payload.get("run"))] = (t0, row["time"] / row["cycle"])
+                    self.row.log(row, log_time=None if t0 is None else int(round((t0 + row["time"]) * 1e9)))
                     self.counts["/crane/row"] = self.counts.get("/crane/row", 0) + 1
                 return
             topic = {"timing": "/crane/timing", "events": "/crane/event", "rig/state": "/rig/state"}.get(sub, "/" + sub)
-            self._channel(topic).log(payload)
+            when = self._time_of(payload) if topic in ("/crane/timing", "/crane/event") else None
+            self._channel(topic).log(payload, log_time=when)
             self.counts[topic] = self.counts.get(topic, 0) + 1
 
 

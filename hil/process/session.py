@@ -138,6 +138,8 @@ class TelemetryObserver:
         self._k0 = 0
 
     def on_cycle(self, k: int, row: tuple, saturated: bool) -> None:
+        if k == 0 and self._proc and self._proc[0].t_cycle0 is not None:    # once: the rows' wall-clock anchor
+            self.tel.anchor(time.time() - time.monotonic() + self._proc[0].t_cycle0)
         self.tel.cycle(k, row, saturated)
         if (k + 1) % self.every == 0:
             proc, k0 = self._proc[0], self._k0

@@ -136,9 +136,25 @@ def test_watch_flat_over_udp_and_the_foxglove_bridge_carry_every_cycle(start_pro
     assert ctl.p.returncode == 0, ctl.output
     assert [r["cycle"] for r in got] == list(range(6001))
     with open(tmp_path / "served.mcap", "rb") as f:
-        rows = [json.loads(m.data) for _, ch, m in mcap_reader.make_reader(f).iter_messages() if ch.topic == "/crane/row"]
-    assert [r["cycle"] for r in rows] == list(range(6001))
-    assert rows[100]["current_cmd"] == got[100]["current_cmd"]
+        served = [(sch, ch.topic, m) for sch, ch, m in mcap_reader.make_reader(f).iter_messages(log_time_order=False)]
+    rows = [(m.log_time, json.loads(m.data)) for _, topic, m in served if topic == "/crane/row"]
+    assert [r["cycle"] for _, r in rows] == list(range(6001))
+    assert rows[100][1]["current_cmd"] == got[100]["current_cmd"]
+    # on the run folder's timeline: a row at cycle 0's wall-clock time + its own time (lockstep: to the
+    # microsecond of the two conversions of the same monotonic reading)
+    res = json.loads((tmp_path / "run" / "result.json").read_text())
+    import datetime
+    t0 = datetime.datetime.fromisoformat(res["wall_clock_cycle0"]).timestamp()
+    assert all(abs(t / 1e9 - (t0 + r["time"])) < 1e-3 for t, r in rows)
+    # every channel with its schema; every event of the controller, on its cycle's time
+    schemas = {topic: json.loads(sch.data) if sch and sch.data else None for sch, topic, _ in served}
+    assert all(schemas.get(t) and schemas[t]["properties"] for t in ("/crane/row", "/crane/timing", "/crane/event"))
+    events = [(m.log_time, json.loads(m.data)) for _, topic, m in served if topic == "/crane/event"]
+    control = [(t, e) for t, e in events if e["process"] == "control"]
+    assert [(e["kind"], e["text"]) for _, e in control] == [(e["kind"], e["text"]) for e in res["events"]]
+    running = [t for t, e in control if e["kind"] == "state" and e["text"] == "RUNNING"][0]
+    done = [t for t, e in control if e["kind"] == "state" and e["text"] == "DONE"][0]
+    assert running <= rows[0][0] + 1e6 and done >= rows[-1][0] - 1e6
 
 
 def test_the_feed_puts_history_that_comes_after_the_live_rows_back_in_order_once():
@@ -222,7 +238,7 @@ def test_viewers_count_and_drop_what_is_not_a_telemetry_message(key, payload):
         def __init__(self, topic, schema=None):
             self.topic = topic
 
-        def log(self, m):
+        def log(self, m, log_time=None):
             logged.append((self.topic, m))
 
     FakeFoxglove = type("FakeFoxglove", (), {"Channel": Channel})
@@ -250,3 +266,86 @@ def test_two_publishers_of_rows_on_the_key_are_shown():
     assert "WARNING    2 publishers of rows on the key (runs aaaa, bbbb)" in w.render(now=0.3)
     w.on_sample("hil/crane1/telemetry", {**msg(10, 5), "run": "bbbb"}, now=1.5)
     assert "WARNING" not in w.render(now=1.6)          # the other one stopped
+
+
+def test_a_foxglove_client_connected_before_the_run_gets_every_channel_and_row_on_its_own_time(
+        start_process, host_bus_args, tmp_path):
+    """A client of the Foxglove WebSocket protocol written from its spec (tests/hil/ws_client.py),
+    connected before the run: every channel advertised with its schema before its first message,
+    every row from cycle 0 once and in order at t0 + its time, every event of the controller."""
+    import datetime
+    import socket
+    import threading
+    from tests.hil.ws_client import WsClient
+    pytest.importorskip("foxglove")
+    bus_args = host_bus_args
+    cp, rp, wsp = next(_ports), next(_ports), next(_ports)
+    fox = start_process("foxglove", "--port", str(wsp), "--zenoh-connect", f"tcp/127.0.0.1:{cp},tcp/127.0.0.1:{rp}",
+                        "--duration", "120")
+    fox.wait_line(lambda s: s.startswith("foxglove: serving"), timeout=30)
+    # measured: foxglove-sdk serves foxglove.sdk.v1 only (docs/telemetry.md lists the viewers that work)
+    old = WsClient(wsp, "foxglove.websocket.v1")
+    assert old.status == 400
+    old.close()
+    ws = WsClient(wsp, "foxglove.sdk.v1")
+    assert ws.status == 101 and ws.headers["sec-websocket-protocol"] == "foxglove.sdk.v1"
+    channels, got, lock = {}, {}, threading.Lock()
+    done = threading.Event()
+
+    def read():
+        ws.sock.settimeout(0.5)
+        while not done.is_set():
+            try:
+                op, data = ws.frame()
+            except socket.timeout:
+                continue
+            except (ConnectionError, OSError):
+                return
+            if op == 1:
+                m = json.loads(data)
+                if m.get("op") == "advertise":
+                    subs = []
+                    with lock:
+                        for ch in m["channels"]:
+                            channels[ch["id"]] = ch
+                            subs.append({"id": ch["id"], "channelId": ch["id"]})
+                    ws.send_json({"op": "subscribe", "subscriptions": subs})
+            elif op == 2:
+                sub, t, body = WsClient.message_data(data)
+                with lock:
+                    got.setdefault(channels[sub]["topic"], []).append((t, json.loads(body)))
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    time.sleep(1.0)                              # advertised and subscribed before the run
+    with lock:
+        before = {ch["topic"]: ch for ch in channels.values()}
+    assert {"/crane/row", "/crane/timing", "/crane/event", "/rig/state"} <= set(before)
+    assert all(json.loads(before[t]["schema"])["properties"] for t in ("/crane/row", "/crane/timing", "/crane/event"))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[trajectory]\nduration = 6.0\n")
+    ctl = start_process("control", *bus_args[0], "--lockstep", "--case", "5", "--run-dir", str(tmp_path / "run"),
+                        "--config", str(cfg), "--zenoh-listen", f"tcp/127.0.0.1:{cp}")
+    rig = start_process("rig", *bus_args[0], "--lockstep", "--zenoh-listen", f"tcp/127.0.0.1:{rp}")
+    ctl.p.wait(timeout=300)
+    ctl.stop()
+    rig.stop()
+    end = time.monotonic() + 20
+    while time.monotonic() < end:
+        with lock:
+            if len(got.get("/crane/row", [])) >= 6001:
+                break
+        time.sleep(0.2)
+    time.sleep(0.5)
+    done.set()
+    reader.join(timeout=5)
+    ws.close()
+    fox.stop()
+    assert ctl.p.returncode == 0, ctl.output
+    res = json.loads((tmp_path / "run" / "result.json").read_text())
+    t0 = datetime.datetime.fromisoformat(res["wall_clock_cycle0"]).timestamp()
+    rows = got["/crane/row"]
+    assert [r["cycle"] for _, r in rows] == list(range(6001))
+    assert all(abs(t / 1e9 - (t0 + r["time"])) < 1e-3 for t, r in rows)
+    control = [e for _, e in got["/crane/event"] if e["process"] == "control"]
+    assert [(e["kind"], e["text"]) for e in control] == [(e["kind"], e["text"]) for e in res["events"]]
