@@ -1,9 +1,10 @@
 """`hil demo [--case N|all]`: the main job: virtual rig + real-time controller on the default bus."""
 from __future__ import annotations
 
+import os
 import time
 
-from drivers.bus import add_bus_options, bus_config_from_args, open_bus, resolve
+from drivers.bus import DEFAULT_LOCAL_CHANNEL, BusConfig, add_bus_options, bus_config_from_args, open_bus, resolve
 from hil.commands.common import (case_list, add_config_options, add_telemetry_options, config_from_args, output_dir,
                                  parse_cases)
 from hil.demo import Demo
@@ -31,6 +32,10 @@ def run(args) -> int:
     exp = config_from_args(args, over)
     cases = parse_cases(args.case)
     kw = resolve(bus_config_from_args(args))
-    open_bus(bus_config_from_args(args)).shutdown()   # a bus that cannot open: one clear error, before any child
+    if kw["interface"] == "crane_local" and kw["channel"] == DEFAULT_LOCAL_CHANNEL and not getattr(args, "channel", None):
+        # a bus of this demo's own: two demos of one user at once never share one (-c crane to join one)
+        kw["channel"] = f"demo-{os.getpid()}"
+    open_bus(BusConfig(kw["interface"], kw["channel"], options={k: v for k, v in kw.items()
+                                                                if k not in ("interface", "channel")})).shutdown()
     root = output_dir(args.out, "--out") / f"{time.strftime('%Y%m%d-%H%M%S')}-demo"
     return Demo(exp, kw, root, out=lambda s: print(s, flush=True), rig_watchdog_ms=DEMO_RIG_WATCHDOG_MS).run(cases)

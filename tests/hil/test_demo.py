@@ -86,3 +86,22 @@ def test_report_names_a_folder_that_is_not_a_run(start_process, tmp_path):
     rep = start_process("report", str(tmp_path))
     rep.p.wait(timeout=60)
     assert rep.p.returncode == 2 and "not a run folder (no result.json)" in rep.stop()
+
+
+def test_two_demos_of_one_user_at_once_each_on_a_bus_of_its_own(start_process, tmp_path):
+    """No -c: each demo makes its own crane_local channel. (On one channel each rig would hear two
+    controllers: a second master, and both runs stop.)"""
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(SHORT)
+    demos = [start_process("demo", "-i", "crane_local", "--config", str(cfg), "--out", str(tmp_path / f"d{i}"),
+                           "--no-telemetry") for i in range(2)]
+    for d in demos:
+        d.p.wait(timeout=300)
+        d.stop()
+    channels = set()
+    for i, d in enumerate(demos):
+        assert d.p.returncode == 0, d.output
+        res = json.loads((demo_dir(tmp_path / f"d{i}") / "case5" / "result.json").read_text())
+        assert res["complete"] and not any(res["frames_rejected"].values()), res["frames_rejected"]
+        channels.add(res["run_info"]["channel"])
+    assert len(channels) == 2 and all(c.startswith("demo-") for c in channels)
