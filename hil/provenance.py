@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime
 import platform
+import shlex
 import socket
 import subprocess
 import sys
@@ -60,7 +61,9 @@ def run_info(interface: str | None, channel: str | None) -> dict:
     now = time.time()
     return {"crane_hil": version(), "versions": versions(), "git_revision": git_revision(),
             "host": socket.gethostname(), "kernel": platform.release(), "platform": platform.platform(),
-            "python_executable": sys.executable, "command": sys.argv,
+            # what to type to run it again (sys.argv[0] is hil/cli.py's path under `python -m hil.cli`)
+            "python_executable": sys.executable, "command": ["hil", *sys.argv[1:]],
+            "command_line": shlex.join(["hil", *sys.argv[1:]]),
             "interface": interface, "channel": channel, "wall_clock_start": iso(now)}
 
 

@@ -25,6 +25,7 @@ def run(args) -> int:
         raise ConfigError("hil export --mcap needs the mcap package: pip install 'crane-hil[mcap]'") from None
     if args.out:
         output_file(args.out, "--out")
+    print(f"export: {args.run_dir}: writing every cycle, event and frame to MCAP ...", flush=True)
     try:
         path, counts = export_mcap(Path(args.run_dir), Path(args.out) if args.out else None)
     except OSError as exc:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from drivers.bus import add_bus_options, bus_config_from_args, describe, open_bus, resolve
@@ -31,9 +32,11 @@ def run(args) -> int:
     bus_cfg = bus_config_from_args(args)
     kw = resolve(bus_cfg)
     bus = open_bus(bus_cfg)
-    print(f"scan: listening on {describe(kw)} for {args.duration:g} s", flush=True)
+    # --json: the JSON alone on stdout (for a pipe), the running text on stderr
+    say = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
+    say(f"scan: listening on {describe(kw)} for {args.duration:g} s")
     try:
-        res = scan(bus, args.duration, dbcs, out=lambda s: print(s, flush=True))
+        res = scan(bus, args.duration, dbcs, out=say)
     finally:
         bus.shutdown()
     if args.json:

@@ -56,6 +56,7 @@ def run(args) -> int:
     out = output_dir(args.out, "--out")
     results, data = {}, {}
     for case in cases:
+        print(f"case {case}: simulating {cfg.trajectory.duration:g} s ...", flush=True)   # a second or more each
         t0 = time.perf_counter()
         r = run_offline(cfg, case)
         wall = time.perf_counter() - t0

@@ -9,6 +9,9 @@ case 1 (0.3 m) does not flatten cases 4-5 (sub-millimetre), and the currents get
 Every panel marks the arrival window Table II reads; a safety stop is a red line. `overlay`
 draws two runs of one case on the same axes (real time vs offline).
 
+`timing` puts the motor current over the loop's timing (timing.csv) with the cycles the host
+held up marked: the cause of a current spike shows under it.
+
 `figure_*` return matplotlib Figures (tests inspect them); `write_*` save PNGs and return their paths.
 """
 from __future__ import annotations
@@ -40,12 +43,13 @@ def _mark(ax, window, stop):
     ax.grid(True, lw=0.3)
 
 
-def figure_case(case: int, d: dict[str, np.ndarray], cfg, window: tuple[float, float], stop: float | None = None):
+def figure_case(case: int, d: dict[str, np.ndarray], cfg, window: tuple[float, float], stop: float | None = None,
+                title: str | None = None):
     """Figs. 8-13 for one case: five panels sharing the time axis."""
     plt = _plt()
     t = d["time"]
     fig, ax = plt.subplots(5, 1, figsize=(8.5, 11), sharex=True)
-    fig.suptitle(f"case {case}")
+    fig.suptitle(title or f"case {case}", fontsize=9 if title else None)
     ax[0].plot(t, d["trolley_position_cmd"], "k--", lw=0.8, label="command x_cmd")
     ax[0].plot(t, d["trolley_position"], lw=0.9, label="trolley_position x")
     ax[0].set_ylabel("position [m]")
@@ -154,6 +158,42 @@ def figure_overlay(case: int, a: dict[str, np.ndarray], b: dict[str, np.ndarray]
     return fig
 
 
+def figure_timing(case: int, d: dict[str, np.ndarray], timing: dict[str, np.ndarray], cfg, window,
+                  title: str, stop: float | None = None):
+    """The current command over the loop's own timing (timing.csv): wake-up lateness, compute time
+    and command->answer latency per cycle. Cycles the host held up (woke more than a period late)
+    are marked on every panel, so a current spike after one shows its cause."""
+    plt = _plt()
+    t = d["time"]
+    n = min(len(t), len(timing.get("cycle", [])))
+    tt = t[:n]
+    period_us = 1e6 / cfg.control_rate_hz
+    jit = timing["wake_jitter_us"][:n]
+    stalled = tt[np.nan_to_num(jit) > period_us]
+    fig, ax = plt.subplots(3, 1, figsize=(8.5, 7.5), sharex=True)
+    fig.suptitle(title, fontsize=9)
+    ax[0].plot(t, d["current_cmd"], lw=0.6, label="current_cmd")
+    for s in (cfg.controller.current_limit, -cfg.controller.current_limit):
+        ax[0].axhline(s, color="0.4", ls=":", lw=0.8)
+    ax[0].set_ylabel("motor current [A]")
+    ax[1].semilogy(tt, np.maximum(jit, 1.0), lw=0.5, label="wake-up lateness")
+    ax[1].axhline(period_us, color="0.4", ls=":", lw=0.8, label=f"one period ({period_us:g} us)")
+    ax[1].set_ylabel("wake-up lateness [us]")
+    ax[2].plot(tt, timing["compute_us"][:n], lw=0.5, label="compute")
+    if "latency_us" in timing and np.isfinite(timing["latency_us"][:n]).any():
+        ax[2].plot(tt, timing["latency_us"][:n], lw=0.5, label="command -> answer latency")
+    ax[2].set_ylabel("time [us]")
+    ax[2].set_xlabel("time [s]")
+    for a in ax:
+        _mark(a, window, stop)
+        if len(stalled):
+            a.vlines(stalled, 0, 1, transform=a.get_xaxis_transform(), colors="tab:red", lw=0.6, alpha=0.5,
+                     label=f"host held the loop up ({len(stalled)} cycles)")
+        a.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def save_figure(fig, path: Path) -> Path:
     fig.savefig(path, dpi=90)
     _plt().close(fig)
@@ -161,12 +201,13 @@ def save_figure(fig, path: Path) -> Path:
 
 
 def write_case_figures(out: Path, runs: dict[int, dict[str, np.ndarray]], cfg, window,
-                       stops: dict[int, float | None] | None = None) -> list[Path]:
+                       stops: dict[int, float | None] | None = None, titles: dict[int, str] | None = None) -> list[Path]:
     """fig_case<N>.png per case and, for several cases, fig_compare.png; [] without matplotlib."""
     if not have_matplotlib():
         return []
-    stops = stops or {}
-    paths = [save_figure(figure_case(c, d, cfg, window, stops.get(c)), out / f"fig_case{c}.png") for c, d in runs.items()]
+    stops, titles = stops or {}, titles or {}
+    paths = [save_figure(figure_case(c, d, cfg, window, stops.get(c), titles.get(c)), out / f"fig_case{c}.png")
+             for c, d in runs.items()]
     if len(runs) > 1:
         paths.append(save_figure(figure_compare(runs, cfg, window, stops), out / "fig_compare.png"))
     return paths
@@ -176,3 +217,9 @@ def write_overlay(path: Path, case: int, a, b, labels, window, stop=None) -> Pat
     if not have_matplotlib():
         return None
     return save_figure(figure_overlay(case, a, b, labels, window, stop), path)
+
+
+def write_timing_figure(path: Path, *args, **kw) -> Path | None:
+    if not have_matplotlib():
+        return None
+    return save_figure(figure_timing(*args, **kw), path)

@@ -132,3 +132,12 @@ def test_foxglove_on_a_busy_port_names_it(tmp_path):
         r = hil("foxglove", "--port", str(busy), "--duration", "2", "--zenoh-connect", "tcp/127.0.0.1:1")
     assert r.returncode == 2 and f"cannot serve on ws://127.0.0.1:{busy}" in r.stderr and "Traceback" not in r.stderr, \
         r.stderr
+
+
+def test_scan_json_is_alone_on_stdout(tmp_path):
+    import os
+    r = hil("scan", "-i", "crane_local", "-c", f"jsonalone{os.getpid()}", "--duration", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert len(lines) == 1 and isinstance(json.loads(lines[0]), dict), r.stdout     # a pipe gets the JSON only
+    assert "scan: listening on crane_local" in r.stderr

@@ -86,3 +86,25 @@ def test_overlay_and_files(runs, tmp_path):
     paths = write_case_figures(tmp_path, d, cfg, (10.0, 15.0))
     assert sorted(p.name for p in paths) == ["fig_case1.png", "fig_case4.png", "fig_case5.png", "fig_compare.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+def test_the_timing_figure_shows_the_stall_under_a_current_spike(runs):
+    """A host stall at 5.0 s (the loop woke 30 ms late) and the current spike that followed it: the
+    timing figure marks the stall on the current panel at the spike's time, and not elsewhere."""
+    from hil.offline.figures import figure_timing
+    cfg, d = runs
+    d5 = {k: v.copy() for k, v in d[5].items()}
+    n = len(d5["time"])
+    k = int(round(5.0 * cfg.control_rate_hz))
+    d5["current_cmd"][k:k + 3] = 25.0
+    timing = {"cycle": np.arange(n), "wake_jitter_us": np.full(n, 40.0), "compute_us": np.full(n, 150.0),
+              "latency_us": np.full(n, 300.0)}
+    timing["wake_jitter_us"][k] = 30_000.0
+    fig = figure_timing(5, d5, timing, cfg, (10.0, 15.0), "case 5, scenario paper, real time 1000 Hz: completed")
+    cur = fig.axes[0]
+    marks = [c for c in cur.collections if c.get_label().startswith("host held the loop up (1 cycles)")]
+    assert len(marks) == 1
+    (seg,) = marks[0].get_segments()
+    assert seg[0][0] == pytest.approx(d5["time"][k])
+    assert "scenario paper" in fig._suptitle.get_text() and "completed" in fig._suptitle.get_text()
+    assert [a.get_ylabel() for a in fig.axes] == ["motor current [A]", "wake-up lateness [us]", "time [us]"]

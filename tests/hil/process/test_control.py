@@ -146,6 +146,8 @@ def check_provenance(run_dir, res):
     info = json.loads((run_dir / "run_info.json").read_text())       # written when the run started
     assert res["run_info"] == info
     assert info["versions"]["python-can"] == can.__version__ and info["versions"]["crane-hil"]
+    # re-runnable as written: the console script and the flags, not hil/cli.py's path
+    assert info["command"][:2] == ["hil", "control"] and info["command_line"].startswith("hil control ")
     if shutil.which("git") and (Path(__file__).resolve().parents[3] / ".git").exists():
         assert info["git_revision"] and len(info["git_revision"].split("+")[0]) == 40
     start = datetime.datetime.fromisoformat(info["wall_clock_start"])
