@@ -6,6 +6,8 @@ Channels (JSON messages, each with a JSON Schema whose properties carry their un
   /crane/event    the run's events (state changes, faults, the stop) from result.json
   /can/raw        every frame of the bus recording: id, extended, direction, dlc, data (hex)
   /can/<MESSAGE>  frames decoded with drivers/crane.dbc (and the run's [device.dbc] file)
+  /canopen/...    a CiA 402 drive's frames decoded: RPDO1/TPDO1 by the mapping in force, named from
+                  its EDS; heartbeats, EMCY, SYNC, NMT
 Metadata records: "config" (config.toml), "run_info" (versions, revision, host), "result".
 One timeline (`Timeline`), in wall-clock nanoseconds (UTC): rows and timing at the run's anchor +
 the row's time; frames and events at their own wall-clock time in real time, and in lockstep (where
@@ -98,7 +100,7 @@ def export_mcap(run_dir: Path, out: Path | None = None) -> tuple[Path, dict]:
             for e in events:
                 put(ch_e, "/crane/event", line.of_wall(t_events + float(e["t"])), e)
         if log_path.is_file():
-            _frames(w, channel, put, log_path, dbs, line)
+            _frames(w, channel, put, log_path, dbs, line, _canopen_decoders(exp, result))
         w.add_metadata("config", {"toml": (run_dir / "config.toml").read_text()})
         if info:
             w.add_metadata("run_info", {k: json.dumps(v) for k, v in info.items()})
@@ -164,7 +166,69 @@ def _databases(exp) -> list:
     return dbs
 
 
-def _frames(w, channel, put, log_path: Path, dbs, line: Timeline) -> None:
+# units of the CiA 402 objects the backend maps (drivers/cia402/device.py), for the schemas
+_CIA402_UNITS = {0x6040: "-", 0x6041: "-", 0x6064: "inc", 0x6071: "per mille of 0x6076", 0x6077: "per mille of 0x6076",
+                 0x6078: "per mille of 0x6075", 0x6072: "per mille of 0x6076"}
+_NMT_STATES = {0: "BOOTUP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
+_INT = {0x0002: "b", 0x0003: "h", 0x0004: "i", 0x0005: "B", 0x0006: "H", 0x0007: "I"}
+
+
+def _canopen_decoders(exp, result: dict) -> dict[int, tuple[str, dict, object]]:
+    """CAN id -> (topic, schema properties, decode(data) -> dict) for a CiA 402 drive's frames: RPDO1 and
+    TPDO1 by the mapping the drive had in force (result.json devices.cia402.mapping, read back at
+    start-up), named from its EDS; heartbeats (the drive's and the controller's), EMCY, SYNC, NMT."""
+    import struct
+    if exp.device.drive != "cia402":
+        return {}
+    import canopen
+    from drivers.cia402.device import eds_path
+    c = exp.device.cia402
+    n = c.node_id
+    try:
+        od = canopen.import_od(str(eds_path(c)), n)
+    except Exception:                         # the EDS is not on this machine: objects by number
+        od = None
+    out: dict[int, tuple[str, dict, object]] = {}
+    mapping = (result.get("devices", {}).get("cia402") or {}).get("mapping") or {}
+    for pdo, cob, canopen_name in (("RPDO1", 0x200 + n, "RxPDO1"), ("TPDO1", 0x180 + n, "TxPDO1")):
+        fields, fmt = [], "<"
+        entries = next((v for k, v in mapping.items() if k.split("_")[0] in (pdo, canopen_name)), [])
+        for entry in entries:                          # "0x6041:0/16"
+            idx, rest = entry.split(":")
+            idx, sub, bits = int(idx, 16), *map(int, rest.split("/"))
+            try:
+                var = od.get_variable(idx, sub) if od is not None else None
+            except (KeyError, AttributeError):
+                var = None
+            ch = _INT.get(var.data_type) if var is not None else None
+            fmt += ch if ch and struct.calcsize(ch) * 8 == bits else {8: "B", 16: "H", 32: "I"}.get(bits, f"{bits // 8}s")
+            fields.append(((var.name if var is not None else f"0x{idx:04X}") + f" 0x{idx:04X}", _CIA402_UNITS.get(idx, "-")))
+        if fields:
+            st = struct.Struct(fmt)
+            names = [f for f, _ in fields]
+
+            def dec(data, st=st, names=names):
+                vals = st.unpack(bytes(data[:st.size]))
+                return {k: (v if isinstance(v, int) else v.hex()) for k, v in zip(names, vals)}
+            out[cob] = (f"/canopen/{pdo}", {f: (u, f) for f, u in fields}, dec)
+
+    def heartbeat(data):
+        state = data[0] & 0x7F if data else None
+        return {"state": state, "state_name": _NMT_STATES.get(state, "unknown")}
+    for node, what in ((n, "drive"), (c.master_node_id, "controller")):
+        out[0x700 + node] = (f"/canopen/heartbeat_{what}", {"state": ("-", "NMT state")}, heartbeat)
+    out[0x80 + n] = ("/canopen/EMCY", {"error_code": ("-", "error code"), "error_register": ("-", "error register")},
+                     lambda d: {"error_code": int.from_bytes(bytes(d[:2]), "little") if len(d) >= 2 else None,
+                                "error_register": d[2] if len(d) >= 3 else None, "data": bytes(d[3:8]).hex()})
+    if exp.device.sync.enabled:
+        out[exp.device.sync.cob_id] = ("/canopen/SYNC", {"counter": ("-", "SYNC counter")},
+                                       lambda d: {"counter": d[0] if d else None})
+    out[0x000] = ("/canopen/NMT", {"command": ("-", "NMT command"), "node": ("-", "node id")},
+                  lambda d: {"command": d[0] if len(d) > 0 else None, "node": d[1] if len(d) > 1 else None})
+    return out
+
+
+def _frames(w, channel, put, log_path: Path, dbs, line: Timeline, canopen_decoders: dict | None = None) -> None:
     raw = channel("/can/raw", "crane_hil.CanFrame", json.dumps({
         "title": "CAN frame", "type": "object", "properties": {
             "id": {"type": "integer", "description": "arbitration id"}, "extended": {"type": "boolean"},
@@ -178,12 +242,23 @@ def _frames(w, channel, put, log_path: Path, dbs, line: Timeline) -> None:
             props = {s.name: (s.unit or "-", (s.comment or s.name).split(".")[0]) for s in m.signals}
             decoded[m.frame_id] = (m, channel(f"/can/{m.name}", f"crane_hil.{m.name}", _schema(m.name, props)),
                                    f"/can/{m.name}")
+    co = {}
+    for cid, (topic, props, fn) in (canopen_decoders or {}).items():
+        co[cid] = (channel(topic, f"crane_hil.{topic.rsplit('/', 1)[-1]}", _schema(topic, props, kind=["number", "null"])),
+                   topic, fn)
     for msg in read_bus_log(log_path):
         if msg.is_error_frame:
             continue
         t = line.of_wall(msg.timestamp)
         put(raw, "/can/raw", t, {"id": msg.arbitration_id, "extended": msg.is_extended_id, "rx": bool(msg.is_rx),
                                  "dlc": msg.dlc, "data": bytes(msg.data).hex()})
+        hit_co = None if msg.is_extended_id else co.get(msg.arbitration_id)
+        if hit_co is not None:
+            try:
+                put(hit_co[0], hit_co[1], t, hit_co[2](msg.data))
+            except Exception:       # a malformed frame stays in /can/raw only
+                pass
+            continue
         hit = decoded.get(msg.arbitration_id)
         if hit is None or hit[0].is_extended_frame != msg.is_extended_id:
             continue

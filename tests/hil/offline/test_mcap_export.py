@@ -118,3 +118,30 @@ def test_real_time_frames_lie_in_their_cycle_on_the_mcap_timeline(start_process,
         late.append((t - t_rows[c]) / 1e6)
         assert -1e6 <= t - t_rows[c] <= budget_ns + 1e6, (c, t - t_rows[c], budget_ns)
     assert np.median(late) < 1.0                                 # ms: the typical command lies within 1 ms of its row
+
+
+def test_canopen_frames_are_decoded_by_the_drives_own_mapping(start_process, host_bus_args, tmp_path):
+    """A CiA 402 run (examples/lab.toml): TPDO1 and RPDO1 decoded by the mapping the drive had in force,
+    checked here against the standard's layout (statusword u16, position actual i32, current actual
+    i16; controlword u16, target torque i16); heartbeats, SYNC on their own topics."""
+    import struct
+    from tests.hil.process.test_lab_rig import SLOW_OK
+    cfg = write(tmp_path, "lab.toml", SLOW_OK + "\n[trajectory]\nduration = 6.0\n")
+    ctl, _ = run_pair(start_process, [host_bus_args[0]], tmp_path, "r", config=cfg)
+    assert ctl.p.returncode == 0, ctl.output
+    run = tmp_path / "r"
+    got, schemas, _ = export(start_process, run)
+    frames = [m for m in read_bus_log(run / "bus.log") if not m.is_error_frame]
+    tpdo = [f for f in frames if f.arbitration_id == 0x181]
+    rpdo = [f for f in frames if f.arbitration_id == 0x201]
+    assert len(got["/canopen/TPDO1"]) == len(tpdo) > 6000 and len(got["/canopen/RPDO1"]) == len(rpdo) > 6000
+    for (_, m), f in zip(got["/canopen/TPDO1"], tpdo):
+        sw, pos, cur = struct.unpack("<Hih", bytes(f.data[:8]))
+        assert (m["Statusword 0x6041"], m["Position actual value 0x6064"], m["Current actual value 0x6078"]) == (sw, pos, cur)
+    for (_, m), f in zip(got["/canopen/RPDO1"], rpdo):
+        cw, tq = struct.unpack("<Hh", bytes(f.data[:4]))
+        assert (m["Controlword 0x6040"], m["Target torque 0x6071"]) == (cw, tq)
+    assert schemas["/canopen/TPDO1"]["properties"]["Position actual value 0x6064"]["unit"] == "inc"
+    states = {m["state_name"] for _, m in got["/canopen/heartbeat_drive"]}
+    assert "OPERATIONAL" in states and got["/canopen/heartbeat_controller"]
+    assert len(got["/canopen/SYNC"]) == sum(f.arbitration_id == 0x080 for f in frames)
