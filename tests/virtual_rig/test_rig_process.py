@@ -204,3 +204,36 @@ def test_a_backlog_of_syncs_does_not_silence_a_camera_on_its_own_clock(start_pro
     assert s["syncs"] > 5000, s                     # the flood came in
     # 2 s at 1 kHz on its own clock; a rig draining its queue before its timers sent a few per second
     assert seen > 0.3 * 2000, (seen, s)
+
+
+def test_a_recording_replayed_onto_a_fresh_rig_ten_times_is_taken_whole_each_time(start_process, tmp_path):
+    """python-can's own can.player replays the controller's half of a recording onto a rig started
+    for it, on crane_local (issue 20.5: one such replay once reached nothing, 0 frames accepted)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from drivers.localbus import bus_root
+    from drivers.protocol_v1.codec import Codec
+    codec = Codec()
+    path = tmp_path / "sent.log"
+    log = can.Logger(str(path))
+    for k in range(400):                          # a controller's lockstep commands, 1 ms apart
+        cid, data = codec.encode_drive_cmd(0.0, 0, k)
+        log.on_message_received(can.Message(timestamp=1_700_000_000.0 + k * 1e-3, arbitration_id=cid, data=data,
+                                            is_extended_id=False, is_rx=False))
+    log.stop()
+    for i in range(10):
+        ch = f"replay{os.getpid()}x{i}"
+        rig = start_process("rig", "--lockstep", "-i", "crane_local", "-c", ch, "--no-telemetry")
+        folder = Path(bus_root()) / ch
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not (folder.is_dir() and any(folder.glob("*.sock"))):
+            time.sleep(0.05)                      # the rig is on the bus: replay onto it
+        played = subprocess.run([sys.executable, "-m", "can.player", "-i", "crane_local", "-c", ch, str(path)],
+                                capture_output=True, text=True, timeout=120)
+        assert played.returncode == 0, played.stderr
+        time.sleep(0.3)
+        rig.stop()
+        s = rig.summary()
+        assert s["frames_accepted"] == 400 and not any(s["frames_rejected"].values()), (i, json.dumps(s)[:400])
