@@ -210,8 +210,39 @@ def to_dict(obj) -> dict:
     return dataclasses.asdict(obj)
 
 
-def to_toml(cfg: ExperimentConfig) -> str:
-    """TOML text of the full configuration (`hil config show`), loadable by `load_config`."""
+def field_comments(cls) -> dict[str, str]:
+    """Each field's comment in the dataclass's source (`name: type = default  # what, [unit]`), which
+    `hil config show` prints beside its key: the code's one description of each setting."""
+    import inspect
+    import re
+    try:
+        src = inspect.getsource(cls)
+    except (OSError, TypeError):
+        return {}
+    out: dict[str, str] = {}
+    names = {f.name for f in dataclasses.fields(cls)}
+    last = None
+    for line in src.splitlines():
+        m = re.match(r"\s{4}(\w+)\s*:[^#]*#\s*(.+?)\s*$", line)
+        more = re.match(r"\s{8,}#\s*(.+?)\s*$", line)          # the comment goes on, under itself
+        if m and m.group(1) in names and m.group(1) not in out:
+            last = m.group(1)
+            out[last] = m.group(2)
+        elif more and last:
+            out[last] += " " + more.group(1)
+        else:
+            last = None
+    return out
+
+
+# CAN identifiers read best in hex (272 is 0x110); node ids stay decimal, as CANopen tools show them
+_HEX_KEYS = ("_id",)
+_DECIMAL_KEYS = ("node_id", "master_node_id")
+
+
+def to_toml(cfg: ExperimentConfig, comments: bool = True) -> str:
+    """TOML text of the full configuration (`hil config show`, each run's config.toml), loadable by
+    `load_config`; with `comments`, each key's description and unit from the code beside it."""
     lines: list[str] = []
 
     def fmt(v):
@@ -223,15 +254,19 @@ def to_toml(cfg: ExperimentConfig) -> str:
             return repr(v) if math.isfinite(v) else ("inf" if v > 0 else "-inf")
         return repr(v)
 
-    def emit(d: dict, prefix: str):
+    def emit(d: dict, prefix: str, obj):
         scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
         tables = {k: v for k, v in d.items() if isinstance(v, dict)}
         if prefix:
             lines.append(f"\n[{prefix}]")
+        notes = field_comments(type(obj)) if comments and dataclasses.is_dataclass(obj) else {}
         for k, v in scalars.items():
-            lines.append(f"{k} = {fmt(v)}")
+            text = (f"0x{v:03X}" if isinstance(v, int) and not isinstance(v, bool) and v >= 0
+                    and k.endswith(_HEX_KEYS) and k not in _DECIMAL_KEYS else fmt(v))
+            line = f"{k} = {text}"
+            lines.append(f"{line:<40}# {notes[k]}" if k in notes else line)
         for k, v in tables.items():
-            emit(v, f"{prefix}.{k}" if prefix else k)
+            emit(v, f"{prefix}.{k}" if prefix else k, getattr(obj, k, None))
 
-    emit(to_dict(cfg), "")
+    emit(to_dict(cfg), "", cfg)
     return "\n".join(lines).lstrip() + "\n"

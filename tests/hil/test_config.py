@@ -83,3 +83,16 @@ def test_safety_realtime_and_telemetry_settings_are_validated_by_name(tmp_path):
         assert "slowest sensor" in str(exc)
     else:
         raise AssertionError("accepted a 100 Hz PSD with a 5 ms timeout")
+
+
+def test_config_show_gives_each_key_its_unit_and_identifiers_in_hex(tmp_path):
+    cfg = load_config()
+    text = to_toml(cfg)
+    lines = text.splitlines()
+    assert "drive_cmd_id = 0x110" in lines and "node_id = 1" in lines            # CAN ids hex, node ids decimal
+    rope = next(s for s in lines if s.startswith("rope_length = 0.64"))
+    assert rope.split("#", 1)[1].strip() == "l [m]"
+    cia = lines[lines.index("[device.cia402]"):]
+    tc = next(s for s in cia if s.startswith("torque_constant = 0.0412"))
+    assert "0x6076" in tc and "K_t * 0x6075" in tc                                # a comment over several lines, whole
+    assert load_config(write(tmp_path, text)) == cfg                             # and it still loads as it was
