@@ -152,6 +152,11 @@ def run(args) -> int:
     state = WatchState()
     lock = threading.Lock()
 
+    def line_out(text: str) -> None:    # one write per line, one writer at a time: lines never interleave
+        with lock:
+            sys.stdout.write(text + "\n")
+            sys.stdout.flush()
+
     def on_sample(k, payload):          # in order and once each (hil.watch.Feed), under the Feed's lock
         if args.flat:
             if k.endswith("/telemetry"):
@@ -159,9 +164,9 @@ def run(args) -> int:
                     if udp:
                         udp[0].sendto(line.encode(), udp[1])
                     else:
-                        print(line, flush=True)
+                        line_out(line)
         elif args.raw:
-            print(raw_line(k, payload), flush=True)
+            line_out(raw_line(k, payload))
         else:
             with lock:
                 state.on_sample(k, payload)
@@ -179,8 +184,7 @@ def run(args) -> int:
         if args.flat:
             return
         if args.raw:
-            with lock:
-                print(raw_line(k, liveliness="PUT" if alive else "DELETE"), flush=True)
+            line_out(raw_line(k, liveliness="PUT" if alive else "DELETE"))
         else:
             with lock:
                 state.on_liveliness(k, alive)

@@ -60,6 +60,18 @@ def test_watch_raw_started_before_and_after_the_controller(start_process, host_b
     rig = start_process("rig", *bus_args[0], "--lockstep", "--zenoh-listen", f"tcp/127.0.0.1:{rp}")
     ctl.wait_line(lambda s: (progress_time(s) or 0) >= 2.0, timeout=120)
     after = start_process("watch", "--raw", "--zenoh-connect", connect, "--duration", "60")
+    # and an independent client: zenoh-ext's own advanced subscriber, late too, with history
+    import zenoh
+    import zenoh.ext as zx
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(connect.split(",")))
+    plain_rows: list[int] = []
+    session = zenoh.open(conf)
+    adv = zx.declare_advanced_subscriber(
+        session, "hil/crane1/telemetry",
+        lambda smp: plain_rows.append(smp.payload.to_bytes()),
+        history=zx.HistoryConfig(detect_late_publishers=True))
     after.wait_line(lambda s: '"hil/crane1/telemetry"' in s, timeout=30)
     ctl.p.wait(timeout=300)
     ctl.stop()
@@ -67,7 +79,13 @@ def test_watch_raw_started_before_and_after_the_controller(start_process, host_b
     time.sleep(1.0)
     for w in (before, after):
         w.stop()
+    adv.undeclare()
+    session.close()
     assert ctl.p.returncode == 0, ctl.output
+    bad = [b for b in plain_rows if not b.startswith(b'{"v"')]
+    assert not bad, bad[:3]
+    cycles = sorted({r[0] for b in plain_rows for r in json.loads(b)["rows"]})
+    assert cycles == list(range(15001))                        # the publishers' cache, by Zenoh's own client
     first = [r for r in raw_records(before) if r["key"] == "hil/crane1/telemetry"]
     late = [r for r in raw_records(after) if r["key"] == "hil/crane1/telemetry"]
     cycles_first = [row[0] for r in first for row in r["payload"]["rows"]]
