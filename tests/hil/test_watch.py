@@ -68,10 +68,13 @@ def test_watch_raw_started_before_and_after_the_controller(start_process, host_b
     conf.insert_json5("connect/endpoints", json.dumps(connect.split(",")))
     plain_rows: list[int] = []
     session = zenoh.open(conf)
-    adv = zx.declare_advanced_subscriber(
-        session, "hil/crane1/telemetry",
-        lambda smp: plain_rows.append(smp.payload.to_bytes()),
-        history=zx.HistoryConfig(detect_late_publishers=True))
+    plain_events: list[dict] = []
+
+    def on_plain(smp):
+        (plain_rows.append if str(smp.key_expr).endswith("/telemetry") else
+         lambda b: plain_events.append(json.loads(b)))(smp.payload.to_bytes())
+    adv = zx.declare_advanced_subscriber(session, "hil/crane1/**", on_plain,
+                                         history=zx.HistoryConfig(detect_late_publishers=True))
     after.wait_line(lambda s: '"hil/crane1/telemetry"' in s, timeout=30)
     ctl.p.wait(timeout=300)
     ctl.stop()
@@ -86,6 +89,9 @@ def test_watch_raw_started_before_and_after_the_controller(start_process, host_b
     assert not bad, bad[:3]
     cycles = sorted({r[0] for b in plain_rows for r in json.loads(b)["rows"]})
     assert cycles == list(range(15001))                        # the publishers' cache, by Zenoh's own client
+    ctl_events = {e["seq"]: (e["kind"], e["text"]) for e in plain_events if e.get("process") == "control" and "seq" in e}
+    res_events = json.loads((tmp_path / "run" / "result.json").read_text())["events"]
+    assert [ctl_events[k] for k in sorted(ctl_events)] == [(e["kind"], e["text"]) for e in res_events]
     first = [r for r in raw_records(before) if r["key"] == "hil/crane1/telemetry"]
     late = [r for r in raw_records(after) if r["key"] == "hil/crane1/telemetry"]
     cycles_first = [row[0] for r in first for row in r["payload"]["rows"]]
