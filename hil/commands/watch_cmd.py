@@ -58,8 +58,9 @@ class Subscription:
     waiting before the publisher came up (a viewer started before the run) got its samples only from
     where the connection stood: 0.31-0.39 s into the run in 3 of 3 tries here (and 1 of 3
     declared only once the publisher's liveliness token came). So when the Feed sees a
-    run first past its start, `rejoin()` declares the subscriber again, now after the publisher,
-    and the Feed drops what comes twice. Call `poll()` from the main thread a few times a second."""
+    run first past its start, the next `poll()` declares the subscriber again, now after the
+    publisher, and the Feed drops what comes twice. Call `poll()` from the main thread a few times a
+    second (never from a Zenoh callback: declaring there could wait on the callback itself)."""
 
     def __init__(self, session, key: str, emit, hold_s: float = 2.0):
         import zenoh.ext as zx
