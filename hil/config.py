@@ -178,7 +178,7 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
         if not p.is_file():
             raise ConfigError(f"config file {str(p)!r}: no such file")
         try:
-            data = tomllib.loads(p.read_text())
+            data = tomllib.loads(p.read_text(encoding="utf-8"))   # TOML is UTF-8, whatever the locale
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {str(p)!r}: not valid TOML: {exc}") from None
         except UnicodeDecodeError as exc:

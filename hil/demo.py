@@ -114,7 +114,7 @@ class Demo:
     def run(self, cases: list[int]) -> int:
         self.root.mkdir(parents=True, exist_ok=True)
         cfg_path = self.root / "demo.toml"
-        cfg_path.write_text(to_toml(self.exp))
+        cfg_path.write_text(to_toml(self.exp), encoding="utf-8")
         self.out(f"demo: virtual rig + controller on {describe(self.bus_kw)}, cases {cases}, "
                  f"{self.exp.trajectory.duration:g} s each in real time at {self.exp.control_rate_hz:g} Hz")
         self.out(f"demo: sensor timeout {self.exp.safety.sensor_timeout_periods:g} control periods, "

@@ -218,7 +218,7 @@ def write_outputs(out: Path, r: SweepResult, exp, worst: int = 5) -> list[Path]:
     for rank, j in enumerate(order[:worst], 1):
         cfg, _ = scenario(exp, r.params[j]["scenario"])
         path = out / f"worst_case{r.case}_{rank}_scenario{r.params[j]['scenario']}.toml"
-        path.write_text(to_toml(cfg))
+        path.write_text(to_toml(cfg), encoding="utf-8")
         paths.append(path)
     try:
         import matplotlib

@@ -188,7 +188,7 @@ def run_control(exp: ExperimentConfig, run: ControlRunConfig, bus: can.BusABC, r
     info = run_info(f"{type(bus).__name__} ({getattr(bus, 'channel_info', '')})", channel)
     info.update(case=run.case, lockstep=run.lockstep)    # how to read the recording, even of a killed run
     try:
-        (run_dir / "config.toml").write_text(to_toml(exp))
+        (run_dir / "config.toml").write_text(to_toml(exp), encoding="utf-8")
         (run_dir / "run_info.json").write_text(json.dumps(info, indent=2))
         reserve_room(run_dir / RESERVE)
     except OSError as exc:
