@@ -19,6 +19,10 @@ def start_rig(start_process, bus_args, *extra):
     return start_process("rig", *bus_args[0], *extra, *(("--config", str(NO_RT)) if emulated else ()))
 
 
+def emulated_bus(bus_args) -> bool:
+    return bus_args[0][1] == "socketcan"          # SocketCAN runs only in the emulating VM here
+
+
 def first_contact(link, timeout=60.0):
     """Wait for the rig's first frames, then send one disabled DRIVE_CMD as a controller does: the
     drive enables only on an edge (a disabled command, then ENABLE)."""
@@ -60,13 +64,26 @@ def test_watchdog_trips_and_latches_until_fault_reset(start_process, bus_args, t
     rig = start_rig(start_process, bus_args, "--watchdog-ms", str(wd * 1000))
     link = RawLink(test_bus)
     first_contact(link)
-    # keep it enabled for a while at 1 kHz-ish, then go silent
-    t_end = time.monotonic() + 0.5
+    # keep it enabled for a while at 1 kHz-ish, then go silent. Under emulation the VM can hold this
+    # process or the rig longer than the watchdog while we send (a trip in the VM lane of 2026-12-22,
+    # host quiet): that trip is the host's, so the phase is redone after a fault reset, at most 3
+    # times, and says so; not enabled for any other reason fails at once.
     k = 0
-    while time.monotonic() < t_end:
-        link.command(0.5, ENABLE, k)
-        k += 1
-        link.poll(time.monotonic(), timeout=0.001)
+    for attempt in range(3):
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            link.command(0.5, ENABLE, k)
+            k += 1
+            link.poll(time.monotonic(), timeout=0.001)
+        if link.enabled:
+            break
+        st = link.encoder.last.status if link.encoder.last else None
+        assert emulated_bus(bus_args) and st is not None and st & EncoderStatus.WATCHDOG_TRIPPED, (attempt, st)
+        print(f"attempt {attempt}: the watchdog tripped while we sent at 1 kHz (the VM held one of us up): again")
+        link.command(0.0, int(DriveFlags.FAULT_RESET), k)
+        assert wait_for(lambda: not link.fault, 5.0, link)
+        link.command(0.0, 0, k + 1)
+        k += 2
     assert link.enabled
     t_last = time.monotonic()
     assert wait_for(lambda: link.fault, 5.0, link, step=0.0005)
