@@ -67,6 +67,23 @@ UNSEEN_AFTER_S = 2.0
 _UCRED = struct.Struct("3i")      # struct ucred: pid, uid, gid (SO_PEERCRED)
 
 
+def _wait(read=(), write=(), timeout: float | None = None) -> set[int]:
+    """The descriptors ready to read or write within `timeout` s (None: no limit). poll(), not
+    select(): select() refuses descriptors >= 1024 (FD_SETSIZE), which a long-lived process (a test
+    session, a GUI that opens many buses) reaches; a bus opened there then never greeted anyone."""
+    p = select.poll()
+    fds = {}
+    for f in read:
+        fd = f if isinstance(f, int) else f.fileno()
+        fds[fd] = fds.get(fd, 0) | select.POLLIN
+    for f in write:
+        fd = f if isinstance(f, int) else f.fileno()
+        fds[fd] = fds.get(fd, 0) | select.POLLOUT
+    for fd, ev in fds.items():
+        p.register(fd, ev)
+    return {fd for fd, _ in p.poll(None if timeout is None else max(0.0, timeout) * 1000.0)}
+
+
 def bus_root() -> str:
     d = os.environ.get("HIL_LOCALBUS_DIR")
     if d:
@@ -246,7 +263,7 @@ class LocalBus(can.BusABC):
     def _accept_loop(self) -> None:
         while not self._closed:
             try:
-                ready, _, _ = select.select([self._listener, self._wake_r], [], [])
+                ready = _wait([self._listener, self._wake_r])
             except (OSError, ValueError):
                 return
             if self._closed or self._wake_r in ready:
@@ -262,7 +279,7 @@ class LocalBus(can.BusABC):
             return
         deadline = time.monotonic() + 2 * RELIST_S
         while later and time.monotonic() < deadline:
-            select.select([self._listener], [], [], 0.02)
+            _wait([self._listener], timeout=0.02)
             self._accept()
             if sum(1 for k in self._conns if k.startswith("in-")) >= later:
                 return
@@ -414,7 +431,7 @@ class LocalBus(can.BusABC):
                     if left <= 0:
                         self.tx_dropped += 1
                         break
-                    select.select([], [c], [], left)
+                    _wait(write=[c], timeout=left)
                 except OSError:           # the peer ended; what it sent before is still ours to read:
                     self._peer_gone.add(key)   # the connection closes at its end-of-file
                     break
@@ -465,7 +482,7 @@ class LocalBus(can.BusABC):
             if wait is None or wait > 0.02:
                 wait = 0.02               # look for new peers in the folder now and then
             try:
-                select.select([self._listener, *self._conns.values()], [], [], wait)
+                _wait([self._listener, *self._conns.values()], timeout=wait)
             except (InterruptedError, ValueError, OSError):
                 pass
             self._accept()

@@ -411,3 +411,31 @@ def test_a_node_killed_and_not_yet_reaped_is_not_unseen(root):
         p.kill()
         p.wait()
         bus.shutdown()
+
+
+def test_a_bus_opened_with_descriptors_past_1024_still_greets_and_hears(root):
+    """A long-lived process (a test session, a GUI) gets descriptors >= 1024, which select() refuses:
+    a bus opened there never accepted nor greeted anyone, and other nodes refused to start beside it
+    as a hidden node (7 tests of one CI run, 2026-12-22). poll() has no such limit."""
+    import os
+    held = []
+    a = b = None
+    try:
+        while not held or held[-1] < 1100:
+            held.append(os.open(os.devnull, os.O_RDONLY))
+        a = LocalBus("ch")
+        b = LocalBus("ch")
+        assert a._listener.fileno() > 1024
+        end = time.monotonic() + 3.0                              # a never reads: its acceptor greets b
+        while b.unseen_peers(grace_s=0.0) and time.monotonic() < end:
+            b.recv(0.05)
+        assert b.unseen_peers(grace_s=0.0) is None
+        b.send(can.Message(arbitration_id=0x110, data=b"\x01", is_extended_id=False))
+        got = a.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x110
+    finally:
+        for bus in (a, b):
+            if bus is not None:
+                bus.shutdown()
+        for fd in held:
+            os.close(fd)
