@@ -170,7 +170,6 @@ def _databases(exp) -> list:
 _CIA402_UNITS = {0x6040: "-", 0x6041: "-", 0x6064: "inc", 0x6071: "per mille of 0x6076", 0x6077: "per mille of 0x6076",
                  0x6078: "per mille of 0x6075", 0x6072: "per mille of 0x6076"}
 _NMT_STATES = {0: "BOOTUP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
-_INT = {0x0002: "b", 0x0003: "h", 0x0004: "i", 0x0005: "B", 0x0006: "H", 0x0007: "I"}
 
 
 def _canopen_decoders(exp, result: dict) -> dict[int, tuple[str, dict, object]]:
@@ -181,7 +180,7 @@ def _canopen_decoders(exp, result: dict) -> dict[int, tuple[str, dict, object]]:
     if exp.device.drive != "cia402":
         return {}
     import canopen
-    from drivers.cia402.device import eds_path
+    from drivers.cia402.device import _INT, eds_path     # the backend's own CiA 301 type -> struct table
     c = exp.device.cia402
     n = c.node_id
     try:
